@@ -1,0 +1,32 @@
+# One entry point for set-up, tests and the demo. `make test` and `make demo` work on a fresh clone.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv test lint demo bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check model index service tests bench
+
+demo: $(STAMP)
+	$(BIN)/python -m service.demo
+
+bench: $(STAMP)
+	$(BIN)/python bench/encoder.py
+	$(BIN)/python bench/index.py
+	$(BIN)/python bench/load.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info
