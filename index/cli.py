@@ -1,0 +1,245 @@
+"""``rpr-index``: build, extend, shrink, inspect, verify and query a map index.
+
+A thin layer over ``index.build``, ``index.store`` and ``index.verify``; heavy imports
+happen inside each command so ``--help`` and ``--version`` answer at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+EXIT_CODES = {"dataset": 4, "index_mismatch": 5, "index_corrupt": 6, "index": 7, "config": 8, "checkpoint": 8}
+EXIT_SCAN = 9  # every scan_* and point_count error
+EXIT_VERIFY_FAILED = 1
+
+MAP_HELP = """\
+MAP_DIR layouts:
+  submaps     <run>/pointcloud_locations_20m.csv (timestamp,northing,easting[,heading])
+              and <run>/pointcloud_20m/<timestamp>.bin (4096x3 float64, benchmark form)
+  poses.csv   a folder of scans with poses.csv: header, then one row per scan with
+              file (or id: name, relative path or stem), x, y, z and either qw,qx,qy,qz
+              or yaw (radians); optional timestamp (integer) and run. Scan format from the
+              suffix (.bin = kitti, .npy, .pcd, .ply) unless --format names one.
+  KITTI       a sequence folder (velodyne/*.bin, calib.txt, poses.txt or ../../poses/SS.txt)
+              or a dataset root with sequences/SS/ (each sequence with poses is a run)
+Raw scans are preprocessed (ground removal, 4096 points, unit ball); benchmark-form
+submaps pass through unchanged."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    from model.io import SCAN_FORMATS
+
+    p = argparse.ArgumentParser(prog="rpr-index", description="Build and use RPR-Net map indexes.",
+                                epilog=MAP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="store_true", help="print the package version and exit")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
+    sub = p.add_subparsers(dest="command")
+
+    def encoding_args(sp):
+        sp.add_argument("--weights", default=None, help="encoder checkpoint (.pt); default: packaged weights")
+        sp.add_argument("--batch-size", type=int, default=16, help="clouds per encoder call (default 16)")
+        sp.add_argument("--workers", type=int, default=2, help="reader/preprocess threads (default 2)")
+        sp.add_argument("--format", choices=SCAN_FORMATS, default=None, help="scan format of a poses.csv folder")
+        sp.add_argument("--no-resume", action="store_true", help="ignore partial results of an interrupted run")
+        sp.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    b = sub.add_parser("build", help="encode a map into a new index", epilog=MAP_HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("map_dir", type=Path, metavar="MAP_DIR")
+    b.add_argument("--out", type=Path, required=True, metavar="INDEX_DIR", help="index directory (replaced atomically)")
+    b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf"), default="auto",
+                   help="auto (default): flat up to 200k submaps, HNSW beyond")
+    encoding_args(b)
+
+    a = sub.add_parser("add", help="append the scans of another map folder")
+    a.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    a.add_argument("more_dir", type=Path, metavar="MORE_DIR")
+    encoding_args(a)
+
+    r = sub.add_parser("remove", help="remove submaps by id")
+    r.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    r.add_argument("ids", nargs="+", metavar="IDS", help="ids, comma lists or ranges: 3 7,8 10-20")
+
+    i = sub.add_parser("info", help="count, kind, spec, weights digest, build date, bounding box")
+    i.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    i.add_argument("--json", action="store_true")
+
+    v = sub.add_parser("verify", help="checksums, ids in FAISS and SQLite, spec against the encoder")
+    v.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    v.add_argument("--weights", default=None, help="encoder checkpoint to check against (default: packaged)")
+    v.add_argument("--no-encoder", action="store_true", help="skip the check against the encoder")
+    v.add_argument("--json", action="store_true")
+
+    q = sub.add_parser("query", help="the top-k submaps of one scan, with scores and poses")
+    q.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    q.add_argument("scan", type=Path, metavar="SCAN")
+    q.add_argument("--format", choices=SCAN_FORMATS, default=None, help="scan format (default: from the suffix)")
+    q.add_argument("-k", type=int, default=5, help="neighbours (default 5)")
+    q.add_argument("--weights", default=None, help="encoder checkpoint (default: packaged weights)")
+    q.add_argument("--json", action="store_true")
+    return p
+
+
+def load_encoder(weights: str | None):
+    """The encoder the commands use (tests replace this function)."""
+    from model.errors import ConfigError
+
+    try:
+        from model.encoder import Encoder
+    except ImportError as e:
+        raise ConfigError(f"the encoder (model.encoder) is not available in this installation: {e}") from None
+    return Encoder.from_pretrained(weights=weights)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.version:
+        from index.manifest import package_version
+
+        print(f"rpr-index {package_version()}")
+        return 0
+    if not args.command:
+        _parser().print_help()
+        return 2
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    from model.errors import RprError
+
+    try:
+        return _COMMANDS[args.command](args)
+    except RprError as e:
+        print(f"error [{e.code}]: {e}", file=sys.stderr)
+        code = e.code
+        return EXIT_SCAN if code.startswith("scan") or code in ("point_count", "unknown_format", "empty_scan") \
+            else EXIT_CODES.get(code, 3)
+    except KeyboardInterrupt:
+        print("interrupted: the previous index is untouched; run the same command to resume", file=sys.stderr)
+        return 130
+
+
+def _build(args) -> int:
+    from index.build import build_index
+
+    encoder = load_encoder(args.weights)
+    s = build_index(args.map_dir, args.out, encoder, kind=args.kind, batch_size=args.batch_size,
+                    workers=args.workers, progress=not args.no_progress, fmt=args.format,
+                    resume=not args.no_resume)
+    print(f"index kind: {s['kind']} ({s['kind_reason']})")
+    print(f"built {s['index_dir']}: {s['count']} submaps ({s['layout']} layout), id {s['index_id']}")
+    print(f"encoded {s['encoded']} (resumed {s['resumed']}) at {s['submaps_per_s']} submaps/s, "
+          f"encoder busy {s['encoder_busy']}, total {s['total_s']} s")
+    return 0
+
+
+def _add(args) -> int:
+    from index.build import add_to_index
+
+    encoder = load_encoder(args.weights)
+    s = add_to_index(args.index_dir, args.more_dir, encoder, batch_size=args.batch_size, workers=args.workers,
+                     progress=not args.no_progress, fmt=args.format, resume=not args.no_resume)
+    print(f"added {s['added']} submaps (ids {s['ids'][0]}-{s['ids'][1]}), skipped {s['skipped']} already present; "
+          f"{s['count']} in all, id {s['index_id']}" if s["added"] else
+          f"nothing added ({s['skipped']} already present); {s['count']} in all")
+    return 0
+
+
+def parse_ids(tokens: list[str]) -> list[int]:
+    """'3', '7,8' and '10-12' forms to a sorted list of ids."""
+    from model.errors import ConfigError
+
+    ids: set[int] = set()
+    for token in tokens:
+        for part in filter(None, token.split(",")):
+            try:
+                if "-" in part:
+                    lo, hi = part.split("-", 1)
+                    ids.update(range(int(lo), int(hi) + 1))
+                else:
+                    ids.add(int(part))
+            except ValueError:
+                raise ConfigError(f"ids must be integers, comma lists or ranges like 10-20, found {part!r}") from None
+    return sorted(ids)
+
+
+def _remove(args) -> int:
+    from index.build import remove_from_index
+
+    s = remove_from_index(args.index_dir, parse_ids(args.ids))
+    print(f"removed {s['removed']} submaps; {s['count']} remain, id {s['index_id']}")
+    return 0
+
+
+def _info(args) -> int:
+    from index.store import MapIndex
+
+    with MapIndex.open(args.index_dir, expected_spec=None, verify=False) as idx:
+        info = idx.info()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    bbox = info["bbox"]
+    rows = [
+        ("index", info["index_dir"]), ("index id", info["index_id"]), ("count", info["count"]),
+        ("kind", f"{info['kind']} {info['params'] or ''}".strip()),
+        ("spec", ", ".join(f"{k}={v}" for k, v in info["spec"].items())),
+        ("weights digest", info["weights_digest"]), ("built at", info["built_at"]),
+        ("package", info["package_version"]),
+        ("bbox min", bbox and " ".join(f"{v:.2f}" for v in bbox["min"])),
+        ("bbox max", bbox and " ".join(f"{v:.2f}" for v in bbox["max"])),
+        ("runs", ", ".join(f"{k} ({v})" for k, v in info["runs"].items())),
+    ]
+    for key, value in rows:
+        print(f"{key:<15} {value}")
+    return 0
+
+
+def _verify(args) -> int:
+    from index.verify import verify_index
+
+    encoder = None if args.no_encoder else load_encoder(args.weights)
+    checks = verify_index(args.index_dir, encoder)
+    ok = all(passed for _, passed, _ in checks)
+    if args.json:
+        print(json.dumps({"ok": ok, "checks": [{"check": n, "ok": p, "detail": d} for n, p, d in checks]}, indent=2))
+    else:
+        for name, passed, detail in checks:
+            print(f"{'ok  ' if passed else 'FAIL'} {name:<10} {detail}")
+        print("verified" if ok else "verification FAILED")
+    return 0 if ok else EXIT_VERIFY_FAILED
+
+
+def _query(args) -> int:
+    import numpy as np
+
+    from index.store import MapIndex
+    from model.io import format_from_suffix, read_scan
+    from model.preprocess import PrepareConfig, prepare
+
+    encoder = load_encoder(args.weights)
+    with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
+                       expected_weights_digest=encoder.weights_digest) as idx:
+        config = PrepareConfig(**idx.manifest.get("preprocess", {}))
+        cloud = prepare(read_scan(args.scan, args.format or format_from_suffix(args.scan)), config)
+        descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)
+        scores, ids = idx.search(descriptor, args.k)
+        hits = [(float(s), r) for s, r in zip(scores[0], idx.metadata(ids[0]), strict=True) if r is not None]
+    if args.json:
+        print(json.dumps({"index_id": idx.index_id, "scan": str(args.scan),
+                          "results": [{"rank": n + 1, "score": s, **r.to_dict()} for n, (s, r) in enumerate(hits)]},
+                         indent=2))
+        return 0
+    print(f"{'rank':>4} {'id':>7} {'score':>7} {'run':<12} {'timestamp':>17} {'x':>10} {'y':>10} {'z':>8} {'yaw':>7}")
+    for n, (s, r) in enumerate(hits):
+        yaw = "" if r.yaw is None else f"{r.yaw:7.3f}"
+        print(f"{n + 1:>4} {r.id:>7} {s:7.4f} {r.run:<12} {r.timestamp:>17} {r.x:10.2f} {r.y:10.2f} {r.z:8.2f} {yaw:>7}")
+    return 0
+
+
+_COMMANDS = {"build": _build, "add": _add, "remove": _remove, "info": _info, "verify": _verify, "query": _query}
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""The FAISS index kinds (flat, hnsw, ivf), their parameters and the automatic choice.
+
+Every kind is wrapped in ``IndexIDMap2`` so FAISS returns submap ids directly and can
+reconstruct every stored descriptor: ``remove`` rebuilds from them, because HNSW cannot
+delete in place and IVF under an id map would renumber its entries wrongly.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import faiss
+import numpy as np
+
+from model.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+KINDS = ("flat", "hnsw", "ivf")
+# Exact search costs ~8 ms per query at 100k and ~112 ms at 1M on our CPUs
+# (docs/measured.md); up to 200k it stays within a ~16 ms budget.
+AUTO_FLAT_LIMIT = 200_000
+
+HNSW_PARAMS = {"M": 32, "efConstruction": 80, "efSearch": 64}
+IVF_NPROBE = 16
+
+
+def choose_kind(kind: str, count: int) -> tuple[str, str]:
+    """Resolve ``kind`` ("auto" or one of KINDS) for ``count`` descriptors; returns (kind, reason)."""
+    if kind == "auto":
+        if count <= AUTO_FLAT_LIMIT:
+            return "flat", f"auto: {count} submaps <= {AUTO_FLAT_LIMIT}, exact search stays fast"
+        return "hnsw", (f"auto: {count} submaps > {AUTO_FLAT_LIMIT}, exact search would cost "
+                        f"~{count / 1e4:.0f} ms a query; HNSW answers in ~1 ms")
+    if kind not in KINDS:
+        raise ConfigError(f"unknown index kind {kind!r}; expected auto or one of {', '.join(KINDS)}")
+    return kind, f"requested: {kind}"
+
+
+def ivf_nlist(count: int) -> int:
+    """Number of IVF cells: ~4 sqrt(n), with at least 39 training points per cell (FAISS' advice)."""
+    return max(1, min(int(4 * math.sqrt(max(count, 1))), count // 39))
+
+
+def make_index(kind: str, dim: int, train: np.ndarray | None = None) -> tuple[faiss.Index, dict]:
+    """A new, empty (but trained) index of ``kind`` for ``dim``-d unit vectors, and its parameters.
+
+    Args:
+        kind: one of KINDS.
+        dim: descriptor dimension.
+        train: descriptors to train IVF's coarse quantizer on (ignored by the other kinds).
+    """
+    if kind == "flat":
+        inner = faiss.IndexFlatIP(dim)
+        params: dict = {}
+    elif kind == "hnsw":
+        inner = faiss.IndexHNSWFlat(dim, HNSW_PARAMS["M"], faiss.METRIC_INNER_PRODUCT)
+        inner.hnsw.efConstruction = HNSW_PARAMS["efConstruction"]
+        inner.hnsw.efSearch = HNSW_PARAMS["efSearch"]
+        params = dict(HNSW_PARAMS)
+    elif kind == "ivf":
+        if train is None or len(train) == 0:
+            raise ConfigError("an ivf index needs descriptors to train on, found none")
+        nlist = ivf_nlist(len(train))
+        quantizer = faiss.IndexFlatIP(dim)
+        inner = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
+        inner.train(np.ascontiguousarray(train, dtype=np.float32))
+        inner.nprobe = min(IVF_NPROBE, nlist)
+        params = {"nlist": nlist, "nprobe": inner.nprobe}
+    else:
+        raise ConfigError(f"unknown index kind {kind!r}; expected one of {', '.join(KINDS)}")
+    # faiss' Python layer keeps `inner` alive as long as the map refers to it
+    return faiss.IndexIDMap2(inner), params
+
+
+def apply_search_params(index: faiss.Index, kind: str, params: dict) -> None:
+    """Re-apply search-time parameters after reading an index from disk."""
+    inner = faiss.downcast_index(index.index) if hasattr(index, "index") else index
+    if kind == "hnsw" and "efSearch" in params:
+        inner.hnsw.efSearch = int(params["efSearch"])
+    elif kind == "ivf" and "nprobe" in params:
+        inner.nprobe = int(params["nprobe"])
+
+
+def stored_ids(index: faiss.Index) -> np.ndarray:
+    """The submap ids held by an ``IndexIDMap2``, in storage order."""
+    return faiss.vector_to_array(index.id_map).astype(np.int64)
+
+
+def stored_vectors(index: faiss.Index) -> np.ndarray:
+    """All descriptors held by an ``IndexIDMap2`` over flat or HNSW storage, in storage order."""
+    n = index.ntotal
+    if n == 0:
+        return np.zeros((0, index.d), dtype=np.float32)
+    inner = faiss.downcast_index(index.index)
+    if isinstance(inner, faiss.IndexIVF):
+        inner.make_direct_map()
+    return inner.reconstruct_n(0, n)

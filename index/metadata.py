@@ -1,0 +1,98 @@
+"""Pose metadata of the submaps in SQLite (stdlib ``sqlite3``), one row per submap id."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Iterable
+from pathlib import Path
+
+from index.records import FIELDS, SubmapRecord
+from model.errors import IndexCorruptError
+
+METADATA_FILE = "metadata.sqlite"
+
+_SCHEMA = """
+CREATE TABLE submaps (
+    id INTEGER PRIMARY KEY,
+    source TEXT NOT NULL,
+    run TEXT NOT NULL,
+    timestamp INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    qw REAL, qx REAL, qy REAL, qz REAL, yaw REAL
+);
+CREATE INDEX submaps_run_time ON submaps (run, timestamp);
+"""
+_COLUMNS = ", ".join(FIELDS)
+
+
+def write_metadata(path: Path, records: Iterable[SubmapRecord]) -> int:
+    """Write a fresh metadata database at ``path`` (which must not exist); returns the row count."""
+    con = sqlite3.connect(path)
+    try:
+        con.executescript(_SCHEMA)
+        rows = ([getattr(r, f) for f in FIELDS] for r in records)
+        con.executemany(f"INSERT INTO submaps ({_COLUMNS}) VALUES ({', '.join('?' * len(FIELDS))})", rows)
+        con.commit()
+        (count,) = con.execute("SELECT COUNT(*) FROM submaps").fetchone()
+    finally:
+        con.close()
+    return int(count)
+
+
+class MetadataReader:
+    """Read-only, thread-safe access to a metadata database.
+
+    One connection guarded by a lock: lookups are a few rows by primary key, so contention is
+    negligible next to the encoder, and one connection keeps the file handle count flat.
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise IndexCorruptError(f"{self.path}: missing, expected the SQLite metadata of the index")
+        # immutable=1: the index directory is never written in place, so skip locking entirely
+        uri = f"{self.path.resolve().as_uri()}?mode=ro&immutable=1"
+        try:
+            self._con = sqlite3.connect(uri, uri=True, check_same_thread=False)
+            self._con.execute("SELECT id FROM submaps LIMIT 1").fetchall()
+        except sqlite3.DatabaseError as e:
+            raise IndexCorruptError(f"{self.path}: not a readable metadata database with a 'submaps' table ({e})") from None
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        self._con.close()
+
+    def count(self) -> int:
+        with self._lock:
+            return int(self._con.execute("SELECT COUNT(*) FROM submaps").fetchone()[0])
+
+    def ids(self) -> list[int]:
+        with self._lock:
+            return [row[0] for row in self._con.execute("SELECT id FROM submaps ORDER BY id")]
+
+    def all(self) -> list[SubmapRecord]:
+        with self._lock:
+            rows = self._con.execute(f"SELECT {_COLUMNS} FROM submaps ORDER BY id").fetchall()
+        return [SubmapRecord(*row) for row in rows]
+
+    def lookup(self, ids: Iterable[int]) -> dict[int, SubmapRecord]:
+        """Records by id for the ids that exist (unknown ids are simply absent)."""
+        wanted = sorted({int(i) for i in ids if int(i) >= 0})
+        found: dict[int, SubmapRecord] = {}
+        with self._lock:
+            for start in range(0, len(wanted), 500):  # stay below SQLite's bound-parameter limit
+                chunk = wanted[start:start + 500]
+                rows = self._con.execute(
+                    f"SELECT {_COLUMNS} FROM submaps WHERE id IN ({', '.join('?' * len(chunk))})", chunk
+                ).fetchall()
+                found.update((row[0], SubmapRecord(*row)) for row in rows)
+        return found
+
+    def bbox_and_runs(self) -> tuple[dict | None, dict[str, int]]:
+        with self._lock:
+            mins = self._con.execute("SELECT MIN(x), MIN(y), MIN(z), MAX(x), MAX(y), MAX(z) FROM submaps").fetchone()
+            runs = dict(self._con.execute("SELECT run, COUNT(*) FROM submaps GROUP BY run ORDER BY run").fetchall())
+        if mins[0] is None:
+            return None, runs
+        return {"min": [round(v, 3) for v in mins[:3]], "max": [round(v, 3) for v in mins[3:]]}, runs

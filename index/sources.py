@@ -1,0 +1,270 @@
+"""Reading MAP_DIR: which scans make up a map, how to read them, and where each one was.
+
+Three layouts are recognised, in this order:
+
+1. The PointNetVLAD submap layout: ``<map>/<run>/pointcloud_locations_20m.csv`` (columns
+   timestamp, northing, easting[, heading]) next to ``<map>/<run>/pointcloud_20m/<ts>.bin``
+   (4096 x 3 float64, benchmark form). Stored as x = northing, y = easting, z = 0, yaw = heading.
+2. A plain folder of scans with ``poses.csv``: a header row, then one row per scan with
+   ``file`` (or ``id``: a file name, relative path or stem), ``x``, ``y``, ``z`` and either
+   ``qw, qx, qy, qz`` or ``yaw`` (radians); optional ``timestamp`` (integer) and ``run``.
+   Scan formats follow the file suffix (``.bin`` = KITTI) unless a format is named.
+3. KITTI odometry: a sequence folder (``velodyne/*.bin`` with ``calib.txt`` and poses in
+   ``poses.txt`` there or ``../../poses/<seq>.txt``), or a dataset root holding
+   ``sequences/<seq>/`` (every sequence with poses becomes a run). Poses are converted to the
+   Velodyne frame of the first scan (x forward, y left, z up); timestamps are microseconds.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from index.records import quaternion_from_matrix, quaternion_from_yaw, yaw_from_quaternion
+from model.errors import DatasetError
+from model.io import SCAN_FORMATS, format_from_suffix
+
+LOCATIONS_CSV = "pointcloud_locations_20m.csv"
+SUBMAP_FOLDER = "pointcloud_20m"
+POSES_CSV = "poses.csv"
+SCAN_SUFFIXES = {".bin", ".npy", ".pcd", ".ply"}
+
+
+@dataclass(frozen=True)
+class MapItem:
+    """One scan of a map, before encoding: where to read it and the pose to store with it."""
+
+    key: str  # stable name within the map (relative path), used to resume builds
+    path: Path
+    fmt: str
+    run: str
+    timestamp: int
+    x: float
+    y: float
+    z: float
+    qw: float | None = None
+    qx: float | None = None
+    qy: float | None = None
+    qz: float | None = None
+    yaw: float | None = None
+
+
+def detect_layout(map_dir: Path) -> str:
+    """'submaps', 'poses_csv' or 'kitti' for a MAP_DIR; DatasetError when none fits."""
+    map_dir = Path(map_dir)
+    if not map_dir.is_dir():
+        raise DatasetError(f"{map_dir}: no such directory, expected a map folder")
+    if any((d / LOCATIONS_CSV).is_file() for d in map_dir.iterdir() if d.is_dir()):
+        return "submaps"
+    if (map_dir / POSES_CSV).is_file():
+        return "poses_csv"
+    if (map_dir / "velodyne").is_dir() or (map_dir / "sequences").is_dir():
+        return "kitti"
+    raise DatasetError(
+        f"{map_dir}: expected <run>/{LOCATIONS_CSV} (submap layout), a {POSES_CSV} (plain folder) "
+        "or velodyne/ or sequences/ (KITTI), found none of them"
+    )
+
+
+def read_map(map_dir: str | Path, fmt: str | None = None) -> tuple[str, list[MapItem]]:
+    """The layout name and the scans of a map, in a deterministic order (run, then timestamp).
+
+    Args:
+        map_dir: the map folder.
+        fmt: scan format for a plain folder (default: from each file's suffix).
+
+    Raises:
+        DatasetError: unknown layout, missing files, malformed pose rows.
+    """
+    map_dir = Path(map_dir)
+    layout = detect_layout(map_dir)
+    if layout == "submaps":
+        items = _read_submaps(map_dir)
+    elif layout == "poses_csv":
+        items = _read_poses_csv(map_dir, fmt)
+    else:
+        items = _read_kitti(map_dir)
+    if not items:
+        raise DatasetError(f"{map_dir}: the {layout} layout lists no scans")
+    keys = [it.key for it in items]
+    if len(set(keys)) != len(keys):
+        raise DatasetError(f"{map_dir}: the same scan is listed more than once")
+    return layout, items
+
+
+def _read_submaps(map_dir: Path) -> list[MapItem]:
+    try:
+        from model.data.layout import read_runs
+    except ImportError:  # the loader of model/data is not there: read the CSVs directly
+        read_runs = _read_runs_minimal
+    items = []
+    for run, submaps in sorted(read_runs(map_dir).items()):
+        for s in submaps:
+            heading = None if s.heading is None or math.isnan(s.heading) else float(s.heading)
+            q = quaternion_from_yaw(heading) if heading is not None else (None,) * 4
+            path = Path(s.path)
+            items.append(MapItem(
+                key=_rel(path, map_dir), path=path, fmt="oxford", run=str(run), timestamp=int(s.timestamp),
+                x=float(s.northing), y=float(s.easting), z=0.0,
+                qw=q[0], qx=q[1], qy=q[2], qz=q[3], yaw=heading,
+            ))
+    return items
+
+
+@dataclass(frozen=True)
+class _Submap:
+    run: str
+    timestamp: int
+    path: Path
+    northing: float
+    easting: float
+    heading: float | None
+
+
+def _read_runs_minimal(map_dir: Path) -> dict[str, list[_Submap]]:
+    runs = {}
+    for run_dir in sorted(d for d in map_dir.iterdir() if (d / LOCATIONS_CSV).is_file()):
+        rows = _csv_rows(run_dir / LOCATIONS_CSV, required=("timestamp", "northing", "easting"))
+        subs = []
+        for line, row in rows:
+            ts = _num(row, "timestamp", run_dir / LOCATIONS_CSV, line, int)
+            path = run_dir / SUBMAP_FOLDER / f"{ts}.bin"
+            heading = _num(row, "heading", run_dir / LOCATIONS_CSV, line, float) if row.get("heading") else None
+            subs.append(_Submap(run_dir.name, ts, path,
+                                _num(row, "northing", run_dir / LOCATIONS_CSV, line, float),
+                                _num(row, "easting", run_dir / LOCATIONS_CSV, line, float), heading))
+        runs[run_dir.name] = sorted(subs, key=lambda s: s.timestamp)
+    return runs
+
+
+def _read_poses_csv(map_dir: Path, fmt: str | None) -> list[MapItem]:
+    csv_path = map_dir / POSES_CSV
+    rows = _csv_rows(csv_path, required=("x", "y", "z"))
+    stems: dict[str, Path] | None = None
+    items = []
+    for line, row in rows:
+        name = (row.get("file") or row.get("id") or "").strip()
+        if not name:
+            raise DatasetError(f"{csv_path}:{line}: expected a 'file' or 'id' column naming the scan, found none")
+        path = map_dir / name
+        if not path.is_file():
+            if stems is None:
+                stems = {p.stem: p for p in sorted(map_dir.rglob("*")) if p.suffix.lower() in SCAN_SUFFIXES}
+            if name not in stems:
+                raise DatasetError(f"{csv_path}:{line}: scan {name!r} not found in {map_dir}")
+            path = stems[name]
+        scan_fmt = fmt or format_from_suffix(path)
+        if scan_fmt not in SCAN_FORMATS:
+            raise DatasetError(f"{path}: cannot tell the scan format from the suffix; expected one of {', '.join(SCAN_FORMATS)}")
+        if all(row.get(c) not in (None, "") for c in ("qw", "qx", "qy", "qz")):
+            q = np.array([_num(row, c, csv_path, line, float) for c in ("qw", "qx", "qy", "qz")])
+            if not 0.9 < np.linalg.norm(q) < 1.1:
+                raise DatasetError(f"{csv_path}:{line}: quaternion norm expected ~1, found {np.linalg.norm(q):.3f}")
+            q = q / np.linalg.norm(q)
+            qw, qx, qy, qz = (float(v) for v in q)
+            yaw = yaw_from_quaternion(qw, qx, qy, qz)
+        elif row.get("yaw") not in (None, ""):
+            yaw = _num(row, "yaw", csv_path, line, float)
+            qw, qx, qy, qz = quaternion_from_yaw(yaw)
+        else:
+            raise DatasetError(f"{csv_path}:{line}: expected a rotation as qw,qx,qy,qz or yaw, found neither")
+        ts = _num(row, "timestamp", csv_path, line, int) if row.get("timestamp") not in (None, "") else line - 2
+        items.append(MapItem(
+            key=_rel(path, map_dir), path=path, fmt=scan_fmt, run=(row.get("run") or "").strip() or map_dir.name,
+            timestamp=ts, x=_num(row, "x", csv_path, line, float), y=_num(row, "y", csv_path, line, float),
+            z=_num(row, "z", csv_path, line, float), qw=qw, qx=qx, qy=qy, qz=qz, yaw=yaw,
+        ))
+    return sorted(items, key=lambda it: (it.run, it.timestamp, it.key))
+
+
+def _read_kitti(map_dir: Path) -> list[MapItem]:
+    # A minimal reader of the KITTI odometry layout (model/data has no KITTI reader yet).
+    if (map_dir / "velodyne").is_dir():
+        sequences = [map_dir]
+    else:
+        sequences = sorted(d for d in (map_dir / "sequences").iterdir() if (d / "velodyne").is_dir())
+    items = []
+    for seq in sequences:
+        poses_file = next((p for p in (seq / "poses.txt", seq.parent.parent / "poses" / f"{seq.name}.txt")
+                           if p.is_file()), None)
+        if poses_file is None:
+            if len(sequences) == 1:
+                raise DatasetError(f"{seq}: expected poses in {seq / 'poses.txt'} or ../../poses/{seq.name}.txt, found neither")
+            continue
+        poses = _kitti_matrices(poses_file)
+        tr = _kitti_calib_tr(seq / "calib.txt")
+        times_file = seq / "times.txt"
+        times = np.loadtxt(times_file, ndmin=1) if times_file.is_file() else None
+        tr_inv = np.linalg.inv(tr)
+        for scan in sorted((seq / "velodyne").glob("*.bin")):
+            frame = int(scan.stem)
+            if frame >= len(poses):
+                raise DatasetError(f"{scan}: frame {frame} but {poses_file} holds {len(poses)} poses")
+            world = tr_inv @ poses[frame] @ tr  # camera-0 world frame -> Velodyne frame of frame 0
+            qw, qx, qy, qz = quaternion_from_matrix(world[:3, :3])
+            ts = int(round(times[frame] * 1e6)) if times is not None and frame < len(times) else frame
+            items.append(MapItem(
+                key=_rel(scan, map_dir), path=scan, fmt="kitti", run=seq.name, timestamp=ts,
+                x=float(world[0, 3]), y=float(world[1, 3]), z=float(world[2, 3]),
+                qw=qw, qx=qx, qy=qy, qz=qz, yaw=math.atan2(world[1, 0], world[0, 0]),
+            ))
+    return items
+
+
+def _kitti_matrices(path: Path) -> np.ndarray:
+    try:
+        values = np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise DatasetError(f"{path}: expected 12 numbers a line, could not parse ({e})") from None
+    if values.shape[1] != 12:
+        raise DatasetError(f"{path}: expected 12 numbers a line, found {values.shape[1]}")
+    mats = np.tile(np.eye(4), (len(values), 1, 1))
+    mats[:, :3, :] = values.reshape(-1, 3, 4)
+    return mats
+
+
+def _kitti_calib_tr(path: Path) -> np.ndarray:
+    tr = np.eye(4)
+    if not path.is_file():
+        return tr  # without calib.txt poses are taken to be the Velodyne's own
+    for line in path.read_text().splitlines():
+        if line.startswith("Tr:"):
+            values = [float(v) for v in line.split()[1:]]
+            if len(values) != 12:
+                raise DatasetError(f"{path}: Tr expected 12 numbers, found {len(values)}")
+            tr[:3, :] = np.array(values).reshape(3, 4)
+            return tr
+    raise DatasetError(f"{path}: expected a 'Tr:' line (Velodyne to camera), found none")
+
+
+def _csv_rows(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict]]:
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        header = [h.strip() for h in reader.fieldnames or []]
+        missing = [c for c in required if c not in header]
+        if missing:
+            raise DatasetError(f"{path}: expected columns {', '.join(required)}, missing {', '.join(missing)} (found {', '.join(header) or 'no header'})")
+        return [(i + 2, {(k or "").strip(): (v or "").strip() for k, v in row.items()})
+                for i, row in enumerate(reader)]
+
+
+def _num(row: dict, col: str, path: Path, line: int, kind: type):
+    text = row.get(col, "")
+    try:
+        value = kind(float(text)) if kind is int else kind(text)
+    except ValueError:
+        raise DatasetError(f"{path}:{line}: column {col!r} expected a number, found {text!r}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise DatasetError(f"{path}:{line}: column {col!r} expected a finite number, found {text!r}")
+    return value
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return Path(path).resolve().relative_to(Path(root).resolve()).as_posix()
+    except ValueError:
+        return str(path)

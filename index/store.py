@@ -1,0 +1,209 @@
+"""MapIndex: a built map index opened read-only: FAISS search plus SQLite pose metadata.
+
+An index directory holds ``faiss.index``, ``metadata.sqlite`` and ``manifest.json``. It is
+never modified in place: ``build``, ``add`` and ``remove`` write a new directory and swap it
+in atomically (``index.atomic``), so an open MapIndex always sees one consistent build.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from pathlib import Path
+
+import faiss
+import numpy as np
+
+from index import kinds
+from index.manifest import (
+    check_compatible,
+    make_manifest,
+    read_manifest,
+    verify_checksums,
+    write_manifest,
+)
+from index.metadata import METADATA_FILE, MetadataReader, write_metadata
+from index.records import SubmapRecord, bounding_box
+from model.errors import IndexCorruptError, IndexMismatchError
+from model.spec import DESCRIPTOR_SPEC, DescriptorSpec
+
+log = logging.getLogger(__name__)
+
+FAISS_FILE = "faiss.index"
+
+
+class MapIndex:
+    """A read-only map index. Safe to search and look up from several threads at once.
+
+    Use :meth:`open`; do not construct directly.
+    """
+
+    def __init__(self, index_dir: Path, manifest: dict, faiss_index: faiss.Index, meta: MetadataReader):
+        self.index_dir = Path(index_dir)
+        self.manifest = manifest
+        self.faiss_index = faiss_index
+        self._meta = meta
+        self.spec = DescriptorSpec.from_dict(manifest["spec"])
+
+    @classmethod
+    def open(cls, index_dir: str | Path, *, expected_spec: DescriptorSpec | None = DESCRIPTOR_SPEC,
+             expected_weights_digest: str | None = None, verify: bool = True,
+             mmap: bool = True) -> MapIndex:
+        """Open an index directory for searching.
+
+        Args:
+            index_dir: a directory written by ``rpr-index build``.
+            expected_spec: the spec of the encoder that will query it (None skips the check).
+            expected_weights_digest: the encoder's weights digest (None skips the check).
+            verify: check every file's sha256 against the manifest (reads every byte once).
+            mmap: memory-map the FAISS file where FAISS supports it (read-only use only).
+
+        Raises:
+            IndexMismatchError: the manifest disagrees with the expected spec or weights.
+            IndexCorruptError: files are missing, fail their checksums, or disagree with each other.
+        """
+        index_dir = Path(index_dir)
+        manifest = read_manifest(index_dir)
+        check_compatible(manifest, expected_spec, expected_weights_digest, str(index_dir))
+        if verify:
+            problems = verify_checksums(index_dir, manifest)
+            if problems:
+                raise IndexCorruptError(f"{index_dir}: checksum verification failed: " + "; ".join(problems))
+        for name in (FAISS_FILE, METADATA_FILE):
+            if name not in manifest["files"]:
+                raise IndexCorruptError(f"{index_dir}: manifest lists no {name}, expected it among its files")
+        index = _read_faiss(index_dir / FAISS_FILE, mmap)
+        spec = DescriptorSpec.from_dict(manifest["spec"])
+        if index.d != spec.dim:
+            raise IndexCorruptError(f"{index_dir}: FAISS index has dimension {index.d}, the manifest says {spec.dim}")
+        if index.ntotal != manifest["count"]:
+            raise IndexCorruptError(f"{index_dir}: FAISS index holds {index.ntotal} descriptors, the manifest says {manifest['count']}")
+        meta = MetadataReader(index_dir / METADATA_FILE)
+        n_meta = meta.count()
+        if n_meta != manifest["count"]:
+            meta.close()
+            raise IndexCorruptError(f"{index_dir}: metadata holds {n_meta} submaps, the manifest says {manifest['count']}")
+        kinds.apply_search_params(index, manifest["kind"], manifest["params"])
+        log.info("opened index %s: %d submaps, kind %s, id %s", index_dir, index.ntotal, manifest["kind"], manifest["index_id"])
+        return cls(index_dir, manifest, index, meta)
+
+    def close(self) -> None:
+        self._meta.close()
+
+    def __enter__(self) -> MapIndex:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __len__(self) -> int:
+        return int(self.faiss_index.ntotal)
+
+    @property
+    def index_id(self) -> str:
+        """A stable id of this build (changes with any change of content)."""
+        return self.manifest["index_id"]
+
+    @property
+    def kind(self) -> str:
+        return self.manifest["kind"]
+
+    def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` most similar stored submaps of each descriptor.
+
+        Args:
+            descriptors: (n, dim) array, unit norm (converted to contiguous float32).
+            k: neighbours per query, >= 1.
+
+        Returns:
+            (scores (n, k) float32 inner products, best first; ids (n, k) int64 submap ids).
+            Where the index holds fewer than ``k`` submaps, ids are -1 and scores -inf.
+        """
+        q = np.ascontiguousarray(descriptors, dtype=np.float32)
+        if q.ndim == 1:
+            q = q[None, :]
+        if q.ndim != 2 or q.shape[1] != self.spec.dim:
+            raise IndexMismatchError(f"descriptors must be (n, {self.spec.dim}), found shape {descriptors.shape}")
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}")
+        if len(q) == 0:
+            return np.zeros((0, k), np.float32), np.zeros((0, k), np.int64)
+        if self.faiss_index.ntotal == 0:
+            return np.full((len(q), k), -np.inf, np.float32), np.full((len(q), k), -1, np.int64)
+        scores, ids = self.faiss_index.search(q, k)
+        scores[ids < 0] = -np.inf
+        return scores, ids.astype(np.int64, copy=False)
+
+    def metadata(self, ids: Iterable[int]) -> list[SubmapRecord | None]:
+        """Records for ``ids`` in the same order (None for -1 padding or unknown ids)."""
+        ids = [int(i) for i in np.asarray(list(ids) if not isinstance(ids, np.ndarray) else ids).ravel()]
+        found = self._meta.lookup(ids)
+        return [found.get(i) for i in ids]
+
+    def get(self, submap_id: int) -> SubmapRecord | None:
+        """The record of one submap id, or None."""
+        return self._meta.lookup([submap_id]).get(int(submap_id))
+
+    def records(self) -> list[SubmapRecord]:
+        """Every record, by id."""
+        return self._meta.all()
+
+    def ids(self) -> list[int]:
+        """Every submap id in the metadata, ascending."""
+        return self._meta.ids()
+
+    def info(self) -> dict:
+        """A summary: count, kind, spec, weights digest, build date, bounding box, runs, id."""
+        bbox, runs = self._meta.bbox_and_runs()
+        m = self.manifest
+        return {
+            "index_dir": str(self.index_dir),
+            "index_id": m["index_id"],
+            "count": m["count"],
+            "kind": m["kind"],
+            "params": m["params"],
+            "spec": m["spec"],
+            "weights_digest": m["encoder"]["weights_digest"],
+            "built_at": m.get("built_at"),
+            "package_version": m.get("package", {}).get("version"),
+            "bbox": bbox,
+            "runs": runs,
+            "sources": m.get("sources", []),
+        }
+
+
+def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
+    flags = faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY if mmap else 0
+    try:
+        index = faiss.read_index(str(path), flags)
+    except RuntimeError as e:
+        if mmap:  # not every index type can be memory-mapped; a plain read tells real corruption apart
+            log.debug("memory-mapping %s failed (%s); reading it whole", path, e)
+            return _read_faiss(path, mmap=False)
+        raise IndexCorruptError(f"{path}: not a readable FAISS index ({str(e).splitlines()[0][:200]})") from None
+    if not isinstance(index, faiss.IndexIDMap2):
+        raise IndexCorruptError(f"{path}: expected a FAISS IndexIDMap2, found {type(index).__name__}")
+    return index
+
+
+def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[SubmapRecord], *,
+                    spec: DescriptorSpec, encoder_config: dict, weights_digest: str, kind: str,
+                    params: dict, next_id: int, sources: list[str], preprocess: dict) -> dict:
+    """Write a complete index into the empty directory ``out_dir``; returns its manifest.
+
+    The caller swaps the directory into place (see ``index.atomic.replace_dir``).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ids = kinds.stored_ids(faiss_index)
+    if sorted(ids.tolist()) != sorted(r.id for r in records):
+        raise IndexCorruptError(f"{out_dir}: refusing to write an index whose FAISS ids and metadata ids differ")
+    faiss.write_index(faiss_index, str(out_dir / FAISS_FILE))
+    write_metadata(out_dir / METADATA_FILE, records)
+    manifest = make_manifest(
+        out_dir, spec=spec, encoder_config=encoder_config, weights_digest=weights_digest,
+        count=faiss_index.ntotal, kind=kind, params=params, next_id=next_id,
+        bbox=bounding_box(records), sources=sources, preprocess=preprocess,
+    )
+    write_manifest(out_dir, manifest)
+    return manifest

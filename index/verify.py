@@ -1,0 +1,62 @@
+"""Checking an index directory end to end: checksums, readability, counts, ids, encoder fit."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import faiss
+
+from index import kinds
+from index.manifest import check_compatible, read_manifest, verify_checksums
+from index.metadata import METADATA_FILE, MetadataReader
+from index.store import FAISS_FILE
+from model.errors import RprError
+from model.spec import DescriptorSpec
+
+
+def verify_index(index_dir: str | Path, encoder=None) -> list[tuple[str, bool, str]]:
+    """Run every check and return (name, passed, detail) for each; never raises on a bad index.
+
+    Args:
+        index_dir: the index directory.
+        encoder: when given, also check the index's spec and weights digest against it.
+    """
+    index_dir = Path(index_dir)
+    checks: list[tuple[str, bool, str]] = []
+    try:
+        manifest = read_manifest(index_dir)
+    except RprError as e:
+        return [("manifest", False, str(e))]
+    checks.append(("manifest", True, f"format {manifest['format_version']}, id {manifest['index_id']}"))
+    problems = verify_checksums(index_dir, manifest)
+    checks.append(("checksums", not problems,
+                   "; ".join(problems) or f"{len(manifest['files'])} files match their sha256"))
+    try:
+        index = faiss.read_index(str(index_dir / FAISS_FILE))
+        meta = MetadataReader(index_dir / METADATA_FILE)
+    except (RuntimeError, RprError) as e:
+        checks.append(("readable", False, str(e).splitlines()[0]))
+        return checks
+    try:
+        spec = DescriptorSpec.from_dict(manifest["spec"])
+        checks.append(("readable", True, f"FAISS {type(index).__name__}, SQLite metadata"))
+        checks.append(("dimension", index.d == spec.dim, f"FAISS d={index.d}, manifest dim={spec.dim}"))
+        n_meta = meta.count()
+        counts_ok = index.ntotal == manifest["count"] == n_meta
+        checks.append(("count", counts_ok,
+                       f"FAISS {index.ntotal}, SQLite {n_meta}, manifest {manifest['count']}"))
+        faiss_ids = set(kinds.stored_ids(index).tolist()) if isinstance(index, faiss.IndexIDMap2) else set()
+        sql_ids = set(meta.ids())
+        only_f, only_s = sorted(faiss_ids - sql_ids), sorted(sql_ids - faiss_ids)
+        checks.append(("ids", not only_f and not only_s,
+                       f"{len(faiss_ids)} ids agree" if not only_f and not only_s else
+                       f"only in FAISS: {only_f[:10]}, only in SQLite: {only_s[:10]}"))
+    finally:
+        meta.close()
+    if encoder is not None:
+        try:
+            check_compatible(manifest, encoder.spec, encoder.weights_digest, str(index_dir))
+            checks.append(("encoder", True, f"spec and weights digest {encoder.weights_digest[:16]}... agree"))
+        except RprError as e:
+            checks.append(("encoder", False, str(e)))
+    return checks
