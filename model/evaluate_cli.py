@@ -1,0 +1,163 @@
+"""``rpr-eval``: the benchmark protocol for RPR-Net and its peers, under rotation.
+
+    rpr-eval --data DIR --out DIR [--model rprnet,pointnetvlad,scancontext]
+             [--weights W] [--baseline-weights W] [--rotation none,yaw:180,so3|sweep]
+             [--kitti ROOT] [--seed S] [--tag T]
+
+Results accumulate in ``OUT/results.json`` (one model per call is fine); ``results.md`` and
+``recall.png`` are rewritten from all of them each time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+MODELS = ("rprnet", "pointnetvlad", "scancontext")
+
+
+def _split(values: list[str]) -> list[str]:
+    return [v.strip() for text in values for v in text.split(",") if v.strip()]
+
+
+def expand_rotations(values: list[str]) -> list[str]:
+    """``sweep`` becomes none and yaw:30 .. yaw:180 (yaw:0 is no rotation); others stay."""
+    from model.rotation import SWEEP_DEGREES
+
+    out: list[str] = []
+    for v in _split(values):
+        items = ["none"] + [f"yaw:{d}" for d in SWEEP_DEGREES if d] if v == "sweep" else [v]
+        out += [i for i in items if i not in out]
+    return out
+
+
+def build_method(name: str, weights: str | None, tag: str | None = None):
+    """The evaluator's :class:`~model.evaluate.Method` for one model name."""
+    from model.errors import ConfigError
+    from model.evaluate import Method
+
+    key = f"{name}-{tag}" if tag else name
+    if name == "rprnet":
+        from model.encoder import Encoder
+
+        enc = Encoder.from_pretrained(weights=weights)
+        return Method(key, enc.encode, info={"weights": weights, "weights_digest":
+                                             enc.weights_digest})
+    if name == "pointnetvlad":
+        from model.baselines.pointnetvlad import (
+            PointNetVLADEmbedder,
+            load_pointnetvlad,
+            weights_digest,
+        )
+
+        model = load_pointnetvlad(weights)
+        return Method(key, PointNetVLADEmbedder(model),
+                      info={"weights": weights, "weights_digest": weights_digest(model),
+                            "config": model.config.to_dict()})
+    if name == "scancontext":
+        from model.baselines.scan_context import ScanContext
+
+        sc = ScanContext()
+        return Method(key, sc.embed, sc.retrieve, info={"config": sc.config.to_dict()})
+    raise ConfigError(f"--model must be one of {', '.join(MODELS)}, found {name!r}")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Evaluate as the parsed arguments say and write the report; returns the merged results."""
+    from model.errors import ConfigError
+    from model.evaluate import (
+        evaluate_settings,
+        kitti_mini_check,
+        load_eval_runs,
+        load_kitti_mini,
+        write_report,
+    )
+    from model.rotation import RotationSetting
+
+    models = _split(args.model)
+    for m in models:
+        if m not in MODELS:
+            raise ConfigError(f"--model must be one of {', '.join(MODELS)}, found {m!r}")
+    rotations = expand_rotations(args.rotation)
+    for r in rotations:
+        RotationSetting.parse(r)  # refuse a bad setting before any work starts
+    if args.data is None and args.kitti is None:
+        raise ConfigError("expected --data DIR or --kitti ROOT (or both), found neither")
+
+    def weights_for(m: str) -> str | None:
+        if m == "pointnetvlad":
+            return args.baseline_weights or (args.weights if "rprnet" not in models else None)
+        return args.weights if m == "rprnet" else None
+
+    methods = [build_method(m, weights_for(m), args.tag) for m in models]
+    results: dict = {"seed": args.seed, "protocol": {"top_k": 25, "match_radius_m": 25.0}}
+    if args.data is not None:
+        runs = load_eval_runs(args.data)
+        results["dataset"] = str(args.data)
+        results["models"] = evaluate_settings(methods, runs, rotations, seed=args.seed)
+    if args.kitti is not None:
+        clouds = load_kitti_mini(args.kitti)
+        results["kitti_mini"] = {
+            m.name: kitti_mini_check(m.embed, clouds, m.retrieve, rotation=args.kitti_rotation,
+                                     seed=args.seed)
+            for m in methods
+        }
+    return write_report(results, args.out)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rpr-eval", description=__doc__.split("\n")[0])
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("--data", type=Path, help="PointNetVLAD-layout dataset folder")
+    p.add_argument("--out", type=Path, default=Path("eval-results"), help="report folder")
+    p.add_argument("--model", action="append", default=None,
+                   help="rprnet, pointnetvlad, scancontext; repeat or comma-separate "
+                        "(default rprnet)")
+    p.add_argument("--weights", default=None,
+                   help="RPR-Net checkpoint (default: packaged weights, else seeded init); "
+                        "PointNetVLAD's when it is the only learned model")
+    p.add_argument("--baseline-weights", default=None, help="PointNetVLAD checkpoint")
+    p.add_argument("--rotation", action="append", default=None,
+                   help="none, yaw:DEG, so3 or sweep; repeat or comma-separate "
+                        "(default none,yaw:180,so3)")
+    p.add_argument("--kitti", type=Path, default=None,
+                   help="kitti-mini folder: also run the real-data check")
+    p.add_argument("--kitti-rotation", default="so3", help="rotation of the KITTI queries")
+    p.add_argument("--seed", type=int, default=0, help="global seed of the per-file rotations")
+    p.add_argument("--tag", default=None, help="suffix of the model names in the report")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    if args.version:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            print(version("rpr"))
+        except PackageNotFoundError:
+            print("unknown")
+        return 0
+    args.model = args.model or ["rprnet"]
+    args.rotation = args.rotation or ["none,yaw:180,so3"]
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    from model.errors import RprError
+
+    try:
+        results = run(args)
+    except RprError as exc:
+        print(f"rpr-eval: error [{exc.code}]: {exc}", file=sys.stderr)
+        return 2
+    md = (args.out / "results.md").read_text()
+    print(md)
+    print(f"wrote {args.out / 'results.json'}, {args.out / 'results.md'}"
+          + (f", {args.out / 'recall.png'}" if results.get("models") else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
