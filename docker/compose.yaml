@@ -1,0 +1,29 @@
+# Build the index from a map folder, then serve it.
+#   RPR_MAP=/path/to/map docker compose -f docker/compose.yaml up
+# The map folder is any layout `rpr-index build` reads (e.g. the output of `rpr-data synth`).
+services:
+  index:
+    build: { context: .., dockerfile: Dockerfile }
+    image: rpr:latest
+    command: ["build-index"]
+    volumes:
+      - ${RPR_MAP:-../data/map}:/data/map:ro
+      - index:/data/index
+    restart: "no"
+
+  serve:
+    image: rpr:latest
+    command: ["serve"]
+    depends_on:
+      index: { condition: service_completed_successfully }
+    environment:
+      RPR_ADMIN_KEY: ${RPR_ADMIN_KEY:-}   # empty: the admin reload route is off
+      RPR_LOG_LEVEL: ${RPR_LOG_LEVEL:-INFO}
+    ports:
+      - "${RPR_PORT:-8000}:8000"
+    volumes:
+      - index:/data/index:ro
+    restart: unless-stopped
+
+volumes:
+  index:

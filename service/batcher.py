@@ -1,0 +1,160 @@
+"""An asyncio micro-batcher: requests that arrive close together share one encoder call.
+
+Each request puts its clouds on a bounded queue and awaits a future. One consumer task takes
+the first waiting group, waits at most ``max_wait`` for more (up to ``max_batch`` clouds), and
+runs the encoder on a dedicated worker thread so the event loop keeps serving. A full queue
+raises :class:`OverloadedError` at once (the route answers 503) instead of piling up work.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.errors import NotReadyError, OverloadedError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Job:
+    clouds: np.ndarray  # (n, P, 3)
+    future: asyncio.Future
+    enqueued: float = field(default_factory=time.perf_counter)
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """One group's descriptors and how its batch went."""
+
+    descriptors: np.ndarray  # (n, dim) float32
+    encode_ms: float  # the encoder call that held this group
+    wait_ms: float  # from enqueue to the start of that call
+    batch_size: int  # clouds in that call, this group's and others'
+
+
+class MicroBatcher:
+    """Group concurrent encode requests into batches, off the event loop.
+
+    Args:
+        encode: ``(n, P, 3) -> (n, dim)``; called on one worker thread, never concurrently.
+        max_batch: most clouds per call (a group larger than this runs alone).
+        max_wait_s: longest wait for more clouds once one is waiting.
+        max_queue: most clouds waiting; past it :meth:`submit` raises ``OverloadedError``.
+        on_batch: optional ``(batch_size, seconds)`` callback, for metrics.
+    """
+
+    def __init__(self, encode: Callable[[np.ndarray], np.ndarray], *, max_batch: int = 16,
+                 max_wait_s: float = 0.002, max_queue: int = 64,
+                 on_batch: Callable[[int, float], None] | None = None):
+        self._encode = encode
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.max_queue = max_queue
+        self._on_batch = on_batch
+        self._jobs: asyncio.Queue[_Job] | None = None
+        self._waiting = 0  # clouds queued, not yet taken by the consumer
+        self._task: asyncio.Task | None = None
+        # One thread: torch already spreads a batch over the cores; two calls would fight.
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rpr-encode")
+
+    @property
+    def depth(self) -> int:
+        """Clouds waiting for the encoder."""
+        return self._waiting
+
+    async def start(self) -> None:
+        """Start the consumer task on the running loop."""
+        self._jobs = asyncio.Queue()
+        self._task = asyncio.create_task(self._run(), name="rpr-batcher")
+
+    async def stop(self) -> None:
+        """Stop taking work; fail what is still queued and release the worker thread."""
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
+        if self._jobs is not None:
+            while not self._jobs.empty():
+                job = self._jobs.get_nowait()
+                if not job.future.done():
+                    job.future.set_exception(NotReadyError("the service is shutting down"))
+        self._waiting = 0
+        self._pool.shutdown(wait=True)
+
+    async def submit(self, clouds: np.ndarray) -> BatchResult:
+        """Encode ``clouds`` (n, P, 3), batched with whatever else is waiting.
+
+        Raises:
+            OverloadedError: the queue holds ``max_queue`` clouds already.
+            NotReadyError: the batcher is not running.
+        """
+        if self._jobs is None or self._task is None:
+            raise NotReadyError("the encoder is not running")
+        n = len(clouds)
+        # A group bigger than the whole queue is still accepted when the queue is empty.
+        if self._waiting and self._waiting + n > self.max_queue:
+            raise OverloadedError(
+                f"the encoder queue holds {self._waiting} clouds, limit {self.max_queue}; retry shortly")
+        job = _Job(clouds, asyncio.get_running_loop().create_future())
+        self._waiting += n
+        self._jobs.put_nowait(job)
+        return await job.future
+
+    async def _run(self) -> None:
+        assert self._jobs is not None
+        loop = asyncio.get_running_loop()
+        carry: _Job | None = None  # a job that did not fit the previous batch
+        while True:
+            first = carry or await self._jobs.get()
+            carry = None
+            batch, size = [first], len(first.clouds)
+            deadline = loop.time() + self.max_wait_s
+            while size < self.max_batch:
+                timeout = deadline - loop.time()
+                try:
+                    job = self._jobs.get_nowait() if timeout <= 0 else await asyncio.wait_for(
+                        self._jobs.get(), timeout)
+                except (asyncio.QueueEmpty, TimeoutError):
+                    break
+                if size + len(job.clouds) > self.max_batch:
+                    carry = job
+                    break
+                batch.append(job)
+                size += len(job.clouds)
+            self._waiting -= size
+            await self._dispatch(loop, batch, size)
+
+    async def _dispatch(self, loop: asyncio.AbstractEventLoop, batch: list[_Job], size: int) -> None:
+        live = [j for j in batch if not j.future.cancelled()]  # clients that went away
+        if not live:
+            return
+        clouds = live[0].clouds if len(live) == 1 else np.concatenate([j.clouds for j in live])
+        start = time.perf_counter()
+        try:
+            out = await loop.run_in_executor(self._pool, self._encode, clouds)
+        except Exception as exc:  # one failed call must not stop the consumer
+            log.exception("encoder call failed for a batch of %d", len(clouds))
+            for j in live:
+                if not j.future.done():
+                    j.future.set_exception(exc)
+            return
+        seconds = time.perf_counter() - start
+        if self._on_batch is not None:
+            self._on_batch(len(clouds), seconds)
+        offset = 0
+        for j in live:
+            n = len(j.clouds)
+            if not j.future.done():
+                j.future.set_result(BatchResult(out[offset:offset + n], seconds * 1e3,
+                                                (start - j.enqueued) * 1e3, len(clouds)))
+            offset += n

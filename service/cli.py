@@ -1,0 +1,78 @@
+"""``rpr-serve``: start the localisation service (a thin layer over :func:`service.app.create_app`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rpr-serve",
+        description="Serve POST /localize over a map index. Settings come from RPR_* environment "
+                    "variables and an optional settings file; flags override both.")
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("--index", dest="index_dir", help="index folder (RPR_INDEX_DIR)")
+    p.add_argument("--weights", help="encoder checkpoint (RPR_WEIGHTS); default packaged or seeded")
+    p.add_argument("--host", help="bind address (RPR_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (RPR_PORT, default 8000; 0 = any free port)")
+    p.add_argument("--settings", help="YAML or JSON settings file (RPR_SETTINGS_FILE)")
+    p.add_argument("--check", action="store_true",
+                   help="load the encoder and the index, report, and exit (0 when they fit)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse flags, validate settings, then run uvicorn (or only check with ``--check``).
+
+    Exit codes: 0 fine, 2 bad settings or a missing/mismatched index or weights.
+    """
+    args = _parser().parse_args(argv)
+    if args.version:
+        from model import __version__
+
+        print(f"rpr-serve {__version__}")
+        return 0
+
+    from model.errors import RprError
+    from service.logs import configure_logging
+    from service.settings import load_settings
+
+    try:
+        settings = load_settings(args.settings, index_dir=args.index_dir, weights=args.weights,
+                                 host=args.host, port=args.port)
+        configure_logging(settings.log_level, settings.log_json)
+        settings.check_paths()
+        if args.check:
+            return _check(settings)
+    except RprError as exc:
+        print(f"rpr-serve: {exc.code}: {exc}", file=sys.stderr)
+        return 2
+
+    import uvicorn
+
+    from service.app import create_app
+
+    app = create_app(settings)
+    # One process: the encoder and the index are loaded once; concurrency comes from batching.
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
+                            access_log=False, timeout_graceful_shutdown=10)
+    server = uvicorn.Server(config)
+    server.run()
+    # uvicorn swallows lifespan start-up errors into a flag; make a failed start visible.
+    return 0 if server.started else 2
+
+
+def _check(settings) -> int:
+    from service.app import _load_encoder, _open_index
+
+    encoder = _load_encoder(settings.weights)
+    index = _open_index(settings.index_dir, encoder)
+    info = index.info()
+    print(f"ok: index {index.index_id} at {settings.index_dir} ({info.get('count')} submaps, "
+          f"{info.get('kind')}), weights {encoder.weights_digest[:12]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""The real server: uvicorn on a free loopback port, talked to with httpx over TCP."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+
+import httpx
+import pytest
+import uvicorn
+
+from service.app import create_app
+from tests.service.conftest import oxford_bytes, place_cloud, rotate_z
+
+OCTET = {"content-type": "application/octet-stream"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def serve(make_settings, encoder):
+    """Start uvicorn in a thread with the given settings; yields the base URL."""
+    servers = []
+
+    def start(**overrides):
+        port = free_port()
+        app = create_app(make_settings(port=port, **overrides), encoder=encoder)
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None,
+                                               access_log=False))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        servers.append((server, thread))
+        deadline = time.monotonic() + 60
+        while not server.started:
+            assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
+            time.sleep(0.05)
+        return f"http://127.0.0.1:{port}"
+
+    yield start
+    for server, thread in servers:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def test_real_server_answers_over_tcp(serve):
+    url = serve()
+    with httpx.Client(base_url=url, timeout=30) as c:
+        assert c.get("/health").json() == {"status": "ok"}
+        assert c.get("/ready").json()["ready"] is True
+        r = c.post("/localize", params={"format": "oxford", "top_k": 2},
+                   content=oxford_bytes(rotate_z(place_cloud(4), 3.0)), headers=OCTET)
+        assert r.status_code == 200, r.text
+        assert r.json()["answer"]["position"]["x"] == 80.0
+        assert "rpr_request_seconds_bucket" in c.get("/metrics").text
+
+
+def test_concurrent_requests_share_encoder_batches(serve):
+    url = serve(max_wait_ms=20)
+    queries = [oxford_bytes(rotate_z(place_cloud(i % 8), 0.1 * i)) for i in range(8)]
+
+    async def go():
+        async with httpx.AsyncClient(base_url=url, timeout=60) as c:
+            return await asyncio.gather(*(c.post("/localize", params={"format": "oxford"},
+                                                 content=q, headers=OCTET) for q in queries))
+
+    responses = asyncio.run(go())
+    assert all(r.status_code == 200 for r in responses)
+    assert max(r.json()["batch_size"] for r in responses) > 1
+    assert [r.json()["answer"]["position"]["x"] for r in responses] == [20.0 * (i % 8) for i in range(8)]
+
+
+def test_full_queue_answers_503_with_retry_after(serve):
+    url = serve(max_batch=1, queue_size=1, max_wait_ms=0)
+    query = oxford_bytes(place_cloud(1))
+
+    async def go():
+        async with httpx.AsyncClient(base_url=url, timeout=60) as c:
+            return await asyncio.gather(*(c.post("/localize", params={"format": "oxford"},
+                                                 content=query, headers=OCTET) for _ in range(16)))
+
+    responses = asyncio.run(go())
+    statuses = [r.status_code for r in responses]
+    assert set(statuses) <= {200, 503} and 200 in statuses
+    refused = [r for r in responses if r.status_code == 503]
+    assert refused, "16 concurrent requests against a queue of 1 should overflow it"
+    assert all(r.headers["retry-after"] == "1" and r.json()["error"]["code"] == "overloaded"
+               for r in refused)
+
+
+def test_content_length_over_the_limit_is_refused_before_the_body_is_sent(serve):
+    url = serve(max_body_bytes=100_000)
+    port = int(url.rsplit(":", 1)[1])
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(b"POST /localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+                  b"Content-Length: 1000000000\r\n\r\n")  # announce 1 GB, send none of it
+        reply = ""
+        while '"request_id"' not in reply:  # headers and body may come in separate packets
+            chunk = s.recv(65536).decode("latin-1")
+            if not chunk:
+                break
+            reply += chunk
+    assert reply.startswith("HTTP/1.1 413"), reply[:200]
+    assert '"payload_too_large"' in reply

@@ -1,0 +1,93 @@
+"""Start-up refuses a missing or mismatched index; settings come from env, file and flags."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from model.errors import ConfigError, IndexMismatchError
+from service.app import create_app
+from service.settings import load_settings
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_missing_index_stops_start_up_naming_the_folder(make_settings, encoder, tmp_path):
+    app = create_app(make_settings(index_dir=tmp_path / "nope"), encoder=encoder)
+    with pytest.raises(ConfigError, match="nope"), TestClient(app):
+        pass
+
+
+def test_mismatched_index_stops_start_up(make_settings, encoder, index_dirs):
+    app = create_app(make_settings(index_dir=index_dirs[2]), encoder=encoder)
+    with pytest.raises(IndexMismatchError, match="index_foreign"), TestClient(app):
+        pass
+
+
+def test_settings_env_over_file_over_defaults(tmp_path, monkeypatch):
+    f = tmp_path / "rpr.yaml"
+    f.write_text("index_dir: /from/file\nmax_batch: 8\nport: 9000\n")
+    monkeypatch.setenv("RPR_PORT", "9100")
+    s = load_settings(f)
+    assert s.index_dir == Path("/from/file") and s.max_batch == 8 and s.port == 9100
+    assert load_settings(f, port=9200).port == 9200
+    monkeypatch.setenv("RPR_SETTINGS_FILE", str(f))
+    assert load_settings().max_batch == 8
+    j = tmp_path / "rpr.json"
+    j.write_text(json.dumps({"queue_size": 99}))
+    assert load_settings(j).queue_size == 99
+
+
+@pytest.mark.parametrize("content,match", [
+    ("no_such_setting: 1\n", "no_such_setting"),
+    ("max_batch: 0\n", "max_batch"),
+    ("max_batch: 32\nqueue_size: 8\n", "queue_size"),
+    ("- a list\n", "mapping"),
+    ("log_level: loud\n", "log_level"),
+])
+def test_bad_settings_are_refused_at_start(tmp_path, content, match):
+    f = tmp_path / "bad.yaml"
+    f.write_text(content)
+    with pytest.raises(ConfigError, match=match):
+        load_settings(f)
+
+
+def test_empty_admin_key_means_no_admin_route(monkeypatch):
+    monkeypatch.setenv("RPR_ADMIN_KEY", "")
+    assert load_settings().admin_key is None
+
+
+def _run(args, env_extra=None):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RPR_")}
+    env.update(env_extra or {})
+    return subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_cli_version_and_check(index_dirs, tmp_path):
+    r = _run([sys.executable, "-m", "service.cli", "--version"])
+    assert r.returncode == 0 and r.stdout.startswith("rpr-serve ")
+    r = _run([sys.executable, "-m", "service.cli", "--check", "--index", str(tmp_path / "absent")])
+    assert r.returncode == 2 and "absent" in r.stderr and "config" in r.stderr
+    r = _run([sys.executable, "-m", "service.cli", "--check"], {"RPR_INDEX_DIR": str(index_dirs[2])})
+    assert r.returncode == 2 and "index_mismatch" in r.stderr
+
+
+def test_docker_entrypoint_checks_and_dispatches(index_dirs, tmp_path):
+    script = str(REPO / "docker" / "entrypoint.sh")
+    py = {"RPR_PYTHON": sys.executable}
+    r = _run(["bash", script, "serve", "--check"], {**py, "RPR_INDEX_DIR": str(index_dirs[0])})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("ok: index ")
+    r = _run(["bash", script, "serve"], {**py, "RPR_INDEX_DIR": str(tmp_path / "empty")})
+    assert r.returncode == 2 and "no index" in r.stderr and "empty" in r.stderr
+    r = _run(["bash", script, "build-index"], {**py, "RPR_MAP_DIR": str(tmp_path / "nomap"),
+                                               "RPR_INDEX_DIR": str(tmp_path / "idx")})
+    assert r.returncode == 2 and "nomap" in r.stderr
+    r = _run(["bash", script, "echo", "passthrough"], py)
+    assert r.returncode == 0 and r.stdout.strip() == "passthrough"
