@@ -300,8 +300,14 @@ def evaluate_method(
     t0 = time.perf_counter()
     described = []
     for run in runs:
-        db = method.embed_all(_rotated(run.database, run.database_keys, setting, seed))
-        q = method.embed_all(_rotated(run.queries, run.query_keys, setting, seed))
+        # a query submap that is also in the database (the benchmark's case) is embedded once
+        keys = list(dict.fromkeys(run.database_keys + run.query_keys))
+        by_key = dict(zip(run.database_keys + run.query_keys, run.database + run.queries,
+                          strict=True))
+        emb = method.embed_all(_rotated([by_key[k] for k in keys], keys, setting, seed))
+        row = {k: i for i, k in enumerate(keys)}
+        db = emb[[row[k] for k in run.database_keys]]
+        q = emb[[row[k] for k in run.query_keys]]
         described.append(RunDescriptors(run.name, db, run.database_xy, q, run.query_xy))
     recall = evaluate_runs(described, method.retrieve)
     seconds = time.perf_counter() - t0
@@ -341,8 +347,7 @@ def load_eval_runs(dataset_dir: str | Path) -> list[EvalRun]:
     Raises:
         DatasetError: the folder does not hold at least two runs.
     """
-    from model.data.layout import read_runs
-    from model.io import read_scan
+    from model.data.layout import load_submap, read_runs
 
     dataset_dir = Path(dataset_dir)
     split = _protocol_split(dataset_dir)
@@ -354,7 +359,7 @@ def load_eval_runs(dataset_dir: str | Path) -> list[EvalRun]:
 
     def cloud(s) -> np.ndarray:
         if s.path not in cache:
-            cache[s.path] = read_scan(s.path, "oxford")
+            cache[s.path] = load_submap(s)
         return cache[s.path]
 
     for name in sorted(split):
@@ -467,7 +472,7 @@ def write_report(results: dict, out_dir: str | Path, merge: bool = True) -> dict
             kept["info"] = entry.get("info", kept.get("info", {}))
             kept["settings"].update(entry["settings"])
         for name, entry in results.get("kitti_mini", {}).items():
-            old.setdefault("kitti_mini", {})[name] = entry
+            old.setdefault("kitti_mini", {}).setdefault(name, {}).update(entry)
         for key in ("dataset", "protocol", "seed"):
             if key in results:
                 old[key] = results[key]
@@ -476,12 +481,16 @@ def write_report(results: dict, out_dir: str | Path, merge: bool = True) -> dict
     md = "# Place recognition under rotation\n\n"
     if results.get("dataset"):
         md += f"Dataset: `{results['dataset']}`\n\n"
-    md += markdown_table(results.get("models", {}))
+    if results.get("models"):
+        md += markdown_table(results["models"])
     if results.get("kitti_mini"):
-        md += "\n## KITTI mini check (recall@1, rotated odd frames against even frames)\n\n"
+        md += ("\n## KITTI mini check\n\nEven frames of each sequence are the database, odd "
+               "frames (rotated) the queries; recall@1 is the share of queries whose nearest "
+               "database frame is from their own sequence.\n\n")
         md += "| model | rotation | recall@1 | queries |\n|---|---|---|---|\n"
-        for name, r in results["kitti_mini"].items():
-            md += f"| {name} | {r['rotation']} | {r['recall_at_1']:.1f} | {r['n_queries']} |\n"
+        for name, by_rot in results["kitti_mini"].items():
+            for label, r in by_rot.items():
+                md += f"| {name} | {label} | {r['recall_at_1']:.1f} | {r['n_queries']} |\n"
     (out_dir / "results.md").write_text(md)
     if results.get("models"):
         plot_recall(results["models"], out_dir / "recall.png")

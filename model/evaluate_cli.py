@@ -43,8 +43,8 @@ def build_method(name: str, weights: str | None, tag: str | None = None):
         from model.encoder import Encoder
 
         enc = Encoder.from_pretrained(weights=weights)
-        return Method(key, enc.encode, info={"weights": weights, "weights_digest":
-                                             enc.weights_digest})
+        return Method(key, enc.encode, info={"weights": getattr(enc, "source", weights),
+                                             "weights_digest": enc.weights_digest})
     if name == "pointnetvlad":
         from model.baselines.pointnetvlad import (
             PointNetVLADEmbedder,
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> dict:
         if m not in MODELS:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, found {m!r}")
     rotations = expand_rotations(args.rotation)
-    for r in rotations:
+    for r in rotations + _split(args.kitti_rotation):
         RotationSetting.parse(r)  # refuse a bad setting before any work starts
     if args.data is None and args.kitti is None:
         raise ConfigError("expected --data DIR or --kitti ROOT (or both), found neither")
@@ -100,8 +100,11 @@ def run(args: argparse.Namespace) -> dict:
     if args.kitti is not None:
         clouds = load_kitti_mini(args.kitti)
         results["kitti_mini"] = {
-            m.name: kitti_mini_check(m.embed, clouds, m.retrieve, rotation=args.kitti_rotation,
-                                     seed=args.seed)
+            m.name: {
+                RotationSetting.parse(r).label: kitti_mini_check(m.embed, clouds, m.retrieve,
+                                                                 rotation=r, seed=args.seed)
+                for r in _split(args.kitti_rotation)
+            }
             for m in methods
         }
     return write_report(results, args.out)
@@ -124,7 +127,8 @@ def parser() -> argparse.ArgumentParser:
                         "(default none,yaw:180,so3)")
     p.add_argument("--kitti", type=Path, default=None,
                    help="kitti-mini folder: also run the real-data check")
-    p.add_argument("--kitti-rotation", default="so3", help="rotation of the KITTI queries")
+    p.add_argument("--kitti-rotation", action="append", default=None,
+                   help="rotations of the KITTI queries (default none,so3)")
     p.add_argument("--seed", type=int, default=0, help="global seed of the per-file rotations")
     p.add_argument("--tag", default=None, help="suffix of the model names in the report")
     p.add_argument("-v", "--verbose", action="store_true", help="log progress")
@@ -143,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     args.model = args.model or ["rprnet"]
     args.rotation = args.rotation or ["none,yaw:180,so3"]
+    args.kitti_rotation = args.kitti_rotation or ["none,so3"]
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     from model.errors import RprError

@@ -250,3 +250,59 @@ def test_kitti_check_on_real_scans():
     assert none["n_queries"] == 30
     assert so3["recall_at_1"] == none["recall_at_1"]  # an invariant descriptor ignores rotation
     assert none["recall_at_1"] > 100 / 6  # better than guessing a sequence
+
+
+def _write_dataset(root: Path, n_runs=3, n_places=8, seed=0) -> Path:
+    """A PointNetVLAD-layout folder: runs that revisit the same places, 50 m apart."""
+    from model.data.layout import write_locations
+
+    rng = np.random.default_rng(seed)
+    places = [_blob_cloud(rng, 4096) for _ in range(n_places)]
+    for r in range(n_runs):
+        run = root / f"run_{r}"
+        (run / "pointcloud_20m").mkdir(parents=True)
+        rows = []
+        for i, p in enumerate(places):
+            ts = 1000 * r + i
+            cloud = p + rng.normal(scale=0.003, size=p.shape)
+            cloud -= cloud.mean(axis=0)
+            cloud /= np.linalg.norm(cloud, axis=1).max() * 1.001
+            cloud.astype("<f8").tofile(run / "pointcloud_20m" / f"{ts}.bin")
+            rows.append((ts, 50.0 * i + r, 0.0, None))
+        write_locations(run / "pointcloud_locations_20m.csv", rows)
+    return root
+
+
+def test_cli_writes_the_report(tmp_path, capsys):
+    from model.evaluate_cli import main
+
+    data = _write_dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    rc = main(["--data", str(data), "--model", "scancontext",
+               "--rotation", "none,yaw:90", "--rotation", "so3", "--out", str(out)])
+    assert rc == 0
+    # a second call adds its model to the same report
+    assert main(["--data", str(data), "--model", "pointnetvlad", "--rotation", "none",
+                 "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    sc = res["models"]["scancontext"]["settings"]
+    assert set(sc) == {"none", "yaw:90", "so3"}
+    assert sc["none"]["n_pairs"] == 6 and sc["none"]["n_queries_evaluated"] == 6 * 8
+    assert sc["none"]["recall_at_1"] == 100.0 and sc["yaw:90"]["recall_at_1"] > 80.0
+    assert "pointnetvlad" in res["models"]
+    assert (out / "recall.png").is_file()
+    assert "| scancontext |" in capsys.readouterr().out
+
+
+def test_cli_refuses_bad_arguments(tmp_path, capsys):
+    from model.evaluate_cli import expand_rotations, main
+
+    assert main(["--data", str(tmp_path), "--model", "minkloc", "--out", str(tmp_path)]) == 2
+    assert "found 'minkloc'" in capsys.readouterr().err
+    assert main(["--data", str(tmp_path), "--rotation", "yaw:400", "--out", str(tmp_path)]) == 2
+    assert "yaw:400" in capsys.readouterr().err
+    assert main(["--data", str(tmp_path / "none"), "--model", "scancontext",
+                 "--out", str(tmp_path)]) == 2
+    assert "[dataset]" in capsys.readouterr().err
+    assert expand_rotations(["sweep", "so3"]) == ["none", "yaw:30", "yaw:60", "yaw:90",
+                                                  "yaw:120", "yaw:150", "yaw:180", "so3"]
