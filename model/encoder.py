@@ -1,0 +1,153 @@
+"""Inference: prepared clouds in, descriptors that obey :data:`model.spec.DESCRIPTOR_SPEC` out.
+
+Checkpoints are plain dicts of tensors and primitives (``{"format", "config", "state_dict",
+"meta"}``) loaded with ``torch.load(weights_only=True)``, so a weights file cannot run code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.errors import CheckpointError, PointCountError, ScanValueError
+from model.network import NetworkConfig, RPRNet
+from model.spec import DESCRIPTOR_SPEC, DescriptorSpec
+from model.weights import DEFAULT_WEIGHTS
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "rpr-checkpoint/1"
+SEEDED_INIT = 0  # the seed of the untrained network used when no weights exist
+
+
+def state_digest(state_dict: dict[str, torch.Tensor]) -> str:
+    """sha256 over the tensors' names, shapes and bytes: the identity of a set of weights.
+
+    Digesting the tensors (not the file) keeps the digest stable across re-saves.
+    """
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name].detach().cpu().contiguous()
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_checkpoint(path: str | Path, model: RPRNet, meta: dict | None = None,
+                    extra: dict | None = None) -> None:
+    """Write weights with their config (and optional training state) as a safe checkpoint."""
+    payload = {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(),
+               "state_dict": model.state_dict(), "meta": meta or {}}
+    payload.update(extra or {})
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)  # atomic: an interrupted save never leaves a truncated checkpoint
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint` (``weights_only``: no code runs)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such weights file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"{path}: not a loadable weights-only checkpoint ({exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}")
+    return payload
+
+
+class Encoder:
+    """RPR-Net in inference mode.
+
+    Args:
+        model: the network (put in eval mode here).
+        source: where the weights came from (a path, or ``"seeded-init"``), for logs and manifests.
+        chunk: clouds per forward pass; small chunks keep the gathered neighbour features in
+            cache and are faster per cloud on a CPU than one large batch.
+    """
+
+    spec: DescriptorSpec = DESCRIPTOR_SPEC
+
+    def __init__(self, model: RPRNet, source: str = "seeded-init", chunk: int = 2):
+        if model.config.out_dim != self.spec.dim:
+            raise CheckpointError(f"network out_dim {model.config.out_dim} does not match the descriptor "
+                                  f"spec's dimension {self.spec.dim}")
+        self.model = model.eval()
+        self.source = source
+        self.chunk = max(1, chunk)
+        self.weights_digest = state_digest(model.state_dict())
+
+    @property
+    def config(self) -> dict:
+        """The network's configuration as a plain dict."""
+        return self.model.config.to_dict()
+
+    @property
+    def n_points(self) -> int:
+        return self.model.config.n_points
+
+    @classmethod
+    def from_pretrained(cls, weights: str | Path | None = None, **kwargs) -> Encoder:
+        """Load weights from a checkpoint; ``None`` takes the packaged weights, else a seeded init."""
+        if weights is None and DEFAULT_WEIGHTS.is_file():
+            weights = DEFAULT_WEIGHTS
+        if weights is None:
+            log.warning("no weights given and none packaged: using the untrained network seeded with %d",
+                        SEEDED_INIT)
+            return cls.from_config(NetworkConfig(), seed=SEEDED_INIT, **kwargs)
+        payload = load_checkpoint(weights)
+        config = NetworkConfig.from_dict(payload["config"])
+        model = RPRNet(config)
+        try:
+            model.load_state_dict(payload["state_dict"])
+        except RuntimeError as exc:
+            raise CheckpointError(f"{weights}: weights do not fit their config ({exc})") from None
+        log.info("loaded RPR-Net weights from %s", weights)
+        return cls(model, source=str(weights), **kwargs)
+
+    @classmethod
+    def from_config(cls, config: NetworkConfig | dict | None = None, seed: int = SEEDED_INIT,
+                    **kwargs) -> Encoder:
+        """An untrained network with a seeded initialisation (deterministic weights)."""
+        if isinstance(config, dict):
+            config = NetworkConfig.from_dict(config)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = RPRNet(config)
+        return cls(model, source=f"seeded-init:{seed}", **kwargs)
+
+    def _check(self, clouds: np.ndarray) -> np.ndarray:
+        clouds = np.asarray(clouds, dtype=np.float64)
+        if clouds.ndim != 3 or clouds.shape[1:] != (self.n_points, 3):
+            raise PointCountError(f"expected prepared clouds of shape (n, {self.n_points}, 3), "
+                                  f"found {clouds.shape}; run model.preprocess.prepare first")
+        if not np.isfinite(clouds).all():
+            raise ScanValueError("prepared clouds hold NaN or infinite coordinates")
+        return clouds
+
+    def encode(self, clouds: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """Descriptors of prepared clouds: (n, 4096, 3) -> (n, 256) float32, unit norm."""
+        if isinstance(clouds, list):
+            clouds = np.stack(clouds) if clouds else np.zeros((0, self.n_points, 3))
+        clouds = self._check(clouds)
+        out = np.zeros((len(clouds), self.spec.dim), dtype=np.float32)
+        with torch.inference_mode():
+            for start in range(0, len(clouds), self.chunk):
+                part = clouds[start:start + self.chunk]
+                geometry = self.model.geometry(part)
+                out[start:start + len(part)] = self.model(torch.from_numpy(part), geometry).numpy()
+        return out
+
+    def encode_one(self, cloud: np.ndarray) -> np.ndarray:
+        """Descriptor of one prepared (4096, 3) cloud."""
+        return self.encode(np.asarray(cloud)[None])[0]
