@@ -12,7 +12,7 @@ import numpy as np
 class SubmapRecord:
     """The pose metadata of one submap in the map index.
 
-    Positions are metres in the map's frame (``x`` = northing, ``y`` = easting for the
+    Positions are metres in the map's frame (``x`` = easting, ``y`` = northing for the
     PointNetVLAD submap layout). The orientation is a unit quaternion (w, x, y, z) and its yaw
     about ``z`` in radians; all four are ``None`` where the source gives no orientation.
     """

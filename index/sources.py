@@ -4,7 +4,9 @@ Three layouts are recognised, in this order:
 
 1. The PointNetVLAD submap layout: ``<map>/<run>/pointcloud_locations_20m.csv`` (columns
    timestamp, northing, easting[, heading]) next to ``<map>/<run>/pointcloud_20m/<ts>.bin``
-   (4096 x 3 float64, benchmark form). Stored as x = northing, y = easting, z = 0, yaw = heading.
+   (4096 x 3 float64, benchmark form), read by ``model.data.layout.read_runs``. Stored as
+   x = easting, y = northing, z = 0, yaw = heading (counter-clockwise from east), as the
+   data layer's scan poses are.
 2. A plain folder of scans with ``poses.csv``: a header row, then one row per scan with
    ``file`` (or ``id``: a file name, relative path or stem), ``x``, ``y``, ``z`` and either
    ``qw, qx, qy, qz`` or ``yaw`` (radians); optional ``timestamp`` (integer) and ``run``.
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from index.records import quaternion_from_matrix, quaternion_from_yaw, yaw_from_quaternion
+from model.data.layout import read_runs
 from model.errors import DatasetError
 from model.io import SCAN_FORMATS, format_from_suffix
 
@@ -97,48 +100,17 @@ def read_map(map_dir: str | Path, fmt: str | None = None) -> tuple[str, list[Map
 
 
 def _read_submaps(map_dir: Path) -> list[MapItem]:
-    try:
-        from model.data.layout import read_runs
-    except ImportError:  # the loader of model/data is not there: read the CSVs directly
-        read_runs = _read_runs_minimal
     items = []
-    for run, submaps in sorted(read_runs(map_dir).items()):
+    for run, submaps in read_runs(map_dir).items():
         for s in submaps:
             heading = None if s.heading is None or math.isnan(s.heading) else float(s.heading)
             q = quaternion_from_yaw(heading) if heading is not None else (None,) * 4
-            path = Path(s.path)
             items.append(MapItem(
-                key=_rel(path, map_dir), path=path, fmt="oxford", run=str(run), timestamp=int(s.timestamp),
-                x=float(s.northing), y=float(s.easting), z=0.0,
+                key=_rel(s.path, map_dir), path=Path(s.path), fmt="oxford", run=str(run),
+                timestamp=int(s.timestamp), x=float(s.easting), y=float(s.northing), z=0.0,
                 qw=q[0], qx=q[1], qy=q[2], qz=q[3], yaw=heading,
             ))
     return items
-
-
-@dataclass(frozen=True)
-class _Submap:
-    run: str
-    timestamp: int
-    path: Path
-    northing: float
-    easting: float
-    heading: float | None
-
-
-def _read_runs_minimal(map_dir: Path) -> dict[str, list[_Submap]]:
-    runs = {}
-    for run_dir in sorted(d for d in map_dir.iterdir() if (d / LOCATIONS_CSV).is_file()):
-        rows = _csv_rows(run_dir / LOCATIONS_CSV, required=("timestamp", "northing", "easting"))
-        subs = []
-        for line, row in rows:
-            ts = _num(row, "timestamp", run_dir / LOCATIONS_CSV, line, int)
-            path = run_dir / SUBMAP_FOLDER / f"{ts}.bin"
-            heading = _num(row, "heading", run_dir / LOCATIONS_CSV, line, float) if row.get("heading") else None
-            subs.append(_Submap(run_dir.name, ts, path,
-                                _num(row, "northing", run_dir / LOCATIONS_CSV, line, float),
-                                _num(row, "easting", run_dir / LOCATIONS_CSV, line, float), heading))
-        runs[run_dir.name] = sorted(subs, key=lambda s: s.timestamp)
-    return runs
 
 
 def _read_poses_csv(map_dir: Path, fmt: str | None) -> list[MapItem]:
@@ -153,7 +125,8 @@ def _read_poses_csv(map_dir: Path, fmt: str | None) -> list[MapItem]:
         path = map_dir / name
         if not path.is_file():
             if stems is None:
-                stems = {p.stem: p for p in sorted(map_dir.rglob("*")) if p.suffix.lower() in SCAN_SUFFIXES}
+                scans = [p for p in sorted(map_dir.rglob("*")) if p.suffix.lower() in SCAN_SUFFIXES]
+                stems = {**{p.stem: p for p in scans}, **{p.name: p for p in scans}}
             if name not in stems:
                 raise DatasetError(f"{csv_path}:{line}: scan {name!r} not found in {map_dir}")
             path = stems[name]

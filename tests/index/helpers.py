@@ -58,7 +58,7 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def benchmark_cloud(rng: np.random.Generator, n: int = 4096) -> np.ndarray:
-    """A random scene of a few blobs and planes in benchmark form (zero mean, inside [-1, 1])."""
+    """A random scene of a few blobs in benchmark form (zero mean, inside the unit ball)."""
     parts = []
     k = int(rng.integers(3, 8))
     sizes = rng.multinomial(n, rng.dirichlet(np.ones(k)))
@@ -68,9 +68,8 @@ def benchmark_cloud(rng: np.random.Generator, n: int = 4096) -> np.ndarray:
         parts.append(centre + rng.standard_normal((size, 3)) * scale)
     pts = np.concatenate(parts)
     pts -= pts.mean(axis=0)
-    pts /= np.abs(pts).max() * 1.0001
-    pts -= pts.mean(axis=0)
-    return pts / max(1.0, np.abs(pts).max() * 1.0001)
+    # inside the unit ball, so that a rotated copy is still in benchmark form
+    return pts / (np.linalg.norm(pts, axis=1).max() * 1.0001)
 
 
 def write_submap_map(root: Path, runs: int = 2, per_run: int = 8, seed: int = 0) -> dict:

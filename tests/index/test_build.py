@@ -31,9 +31,9 @@ def test_round_trip_rotated_queries_find_their_own_submap(tmp_path, small_map, e
         assert top == expected.id, key
         assert score > 0.99
     rec = idx.get(int(ids[0, 0]))
-    assert rec.run == "run_00" and rec.x == 100.0 and rec.y == 50.0 and rec.yaw == 0.0
+    assert rec.run == "run_00" and rec.x == 50.0 and rec.y == 100.0 and rec.yaw == 0.0
     info = idx.info()
-    assert info["count"] == 16 and info["bbox"] == {"min": [100.0, 47.0, 0.0], "max": [170.0, 50.0, 0.0]}
+    assert info["count"] == 16 and info["bbox"] == {"min": [47.0, 100.0, 0.0], "max": [50.0, 170.0, 0.0]}
     assert info["runs"] == {"run_00": 8, "run_01": 8}
     assert not work_dir_for(tmp_path / "idx").exists()
 

@@ -1,0 +1,157 @@
+"""Opening an index: refusing corrupt files and mismatched manifests; add/remove consistency."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from index.build import add_to_index, build_index, remove_from_index
+from index.kinds import stored_ids
+from index.manifest import MANIFEST_FILE
+from index.store import FAISS_FILE, MapIndex
+from index.verify import verify_index
+from model.errors import IndexCorruptError, IndexError_, IndexMismatchError
+from model.spec import DescriptorSpec
+from tests.index.helpers import HistogramEncoder, write_submap_map
+
+
+@pytest.fixture
+def built(tmp_path, small_map, encoder):
+    map_dir, clouds = small_map
+    build_index(map_dir, tmp_path / "idx", encoder, progress=False)
+    return tmp_path / "idx", clouds
+
+
+def test_corrupted_faiss_file_is_refused(built):
+    index_dir, _ = built
+    path = index_dir / FAISS_FILE
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(IndexCorruptError, match=r"faiss.index: sha256 expected .*, found"):
+        MapIndex.open(index_dir)
+    checks = {name: ok for name, ok, _ in verify_index(index_dir)}
+    assert checks["checksums"] is False and checks["count"] is True
+
+
+def test_truncated_and_missing_files_are_refused(built):
+    index_dir, _ = built
+    (index_dir / "metadata.sqlite").write_bytes(b"")
+    with pytest.raises(IndexCorruptError, match=r"metadata.sqlite: expected \d+ bytes, found 0"):
+        MapIndex.open(index_dir)
+    (index_dir / MANIFEST_FILE).unlink()
+    with pytest.raises(IndexCorruptError, match="manifest.json: missing"):
+        MapIndex.open(index_dir)
+    with pytest.raises(IndexCorruptError, match="no such index directory"):
+        MapIndex.open(index_dir / "nope")
+
+
+def test_unchecked_garbage_is_still_refused(built):
+    index_dir, _ = built
+    (index_dir / FAISS_FILE).write_bytes(b"not a faiss index at all")
+    with pytest.raises(IndexCorruptError, match="not a readable FAISS index"):
+        MapIndex.open(index_dir, verify=False)
+
+
+def test_mismatched_manifest_is_refused(built, encoder):
+    index_dir, _ = built
+    with pytest.raises(IndexMismatchError, match=r"weights digest expected 0000000000000000\.\.\..*built with"):
+        MapIndex.open(index_dir, expected_weights_digest="0" * 64)
+    with pytest.raises(IndexMismatchError, match="descriptor dim expected 128 .* built with 256"):
+        MapIndex.open(index_dir, expected_spec=DescriptorSpec(dim=128))
+    with pytest.raises(IndexMismatchError, match="descriptor normalization expected 'none'"):
+        MapIndex.open(index_dir, expected_spec=DescriptorSpec(normalization="none"))
+    manifest = json.loads((index_dir / MANIFEST_FILE).read_text())
+    manifest["spec"]["dim"] = 512
+    (index_dir / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(IndexMismatchError, match="descriptor dim expected 256 .* built with 512"):
+        MapIndex.open(index_dir)
+    with pytest.raises(IndexCorruptError, match="FAISS index has dimension 256, the manifest says 512"):
+        MapIndex.open(index_dir, expected_spec=None)
+
+
+def test_search_refuses_wrong_dimension(built):
+    idx = MapIndex.open(built[0])
+    with pytest.raises(IndexMismatchError, match=r"descriptors must be \(n, 256\), found shape \(2, 128\)"):
+        idx.search(np.zeros((2, 128), np.float32), 1)
+
+
+def _consistent(index_dir):
+    idx = MapIndex.open(index_dir, mmap=False)
+    faiss_ids = sorted(stored_ids(idx.faiss_index).tolist())
+    assert faiss_ids == idx.ids() == sorted(r.id for r in idx.records())
+    assert all(ok for _, ok, _ in verify_index(index_dir))
+    return idx
+
+
+def test_add_and_remove_keep_faiss_and_sqlite_consistent(tmp_path, built, encoder):
+    index_dir, clouds = built
+    more = tmp_path / "more"
+    more_clouds = write_submap_map(more, runs=1, per_run=5, seed=42)
+    summary = add_to_index(index_dir, more, encoder, progress=False)
+    assert summary["added"] == 5 and summary["ids"] == [16, 20] and summary["count"] == 21
+    idx = _consistent(index_dir)
+    scores, ids = idx.search(encoder.encode(list(more_clouds.values())), 1)
+    assert ids[:, 0].tolist() == [16, 17, 18, 19, 20]
+    assert add_to_index(index_dir, more, encoder, progress=False)["added"] == 0  # same files again
+
+    summary = remove_from_index(index_dir, [3, 17, 20])
+    assert summary["count"] == 18
+    idx = _consistent(index_dir)
+    assert idx.get(3) is None and idx.get(4) is not None
+    _, ids = idx.search(encoder.encode(list(clouds.values())), 1)
+    assert 3 not in ids[:, 0] and ids[4, 0] == 4
+    with pytest.raises(IndexError_, match=r"ids 3, 99 are not in the index .*nothing removed"):
+        remove_from_index(index_dir, [3, 99, 5])
+    assert len(MapIndex.open(index_dir)) == 18
+    # re-adding the map brings back only the removed submap, under a new id: ids are never reused
+    add = add_to_index(index_dir, tmp_path / "map", encoder, progress=False)
+    assert add["added"] == 1 and add["ids"] == [21, 21]
+    more2 = tmp_path / "more2"
+    write_submap_map(more2, runs=1, per_run=2, seed=43)
+    assert add_to_index(index_dir, more2, encoder, progress=False)["ids"] == [22, 23]
+    _consistent(index_dir)
+
+
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_remove_rebuilds_approximate_kinds(tmp_path, small_map, encoder, kind):
+    map_dir, clouds = small_map
+    build_index(map_dir, tmp_path / "idx", encoder, kind=kind, progress=False)
+    remove_from_index(tmp_path / "idx", [0, 1])
+    idx = _consistent(tmp_path / "idx")
+    assert idx.kind == kind and len(idx) == 14
+    _, ids = idx.search(encoder.encode(list(clouds.values())[2:]), 1)
+    assert ids[:, 0].tolist() == list(range(2, 16))
+
+
+def test_add_refuses_other_weights(tmp_path, built):
+    index_dir, _ = built
+    with pytest.raises(IndexMismatchError, match="weights digest"):
+        add_to_index(index_dir, tmp_path / "map", HistogramEncoder(seed=5), progress=False)
+
+
+def test_concurrent_searches_and_lookups_agree(built, encoder):
+    index_dir, clouds = built
+    idx = MapIndex.open(index_dir)
+    queries = encoder.encode(list(clouds.values()))
+    expected_scores, expected_ids = idx.search(queries, 4)
+    errors = []
+
+    def worker(seed):
+        rng = np.random.default_rng(seed)
+        for _ in range(50):
+            rows = rng.choice(len(queries), 3)
+            s, i = idx.search(queries[rows], 4)
+            recs = idx.metadata(i[:, 0])
+            if not (np.array_equal(i, expected_ids[rows]) and [r.id for r in recs] == i[:, 0].tolist()):
+                errors.append(seed)
+
+    threads = [threading.Thread(target=worker, args=(s,)) for s in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
