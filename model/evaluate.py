@@ -340,20 +340,30 @@ def evaluate_settings(
 def load_eval_runs(dataset_dir: str | Path) -> list[EvalRun]:
     """The test runs of a PointNetVLAD-layout folder, with their clouds read into memory.
 
-    Database and queries come from ``model.data.sets`` when it offers them; otherwise every
-    submap of a run is both a database and a query submap (the layout alone marks no test
-    regions).
+    Database and queries come from ``model.data.sets`` when it offers them (a function
+    ``evaluation_sets(dataset_dir) -> {run: (database submaps, query submaps)}``); otherwise
+    from the test regions in the folder's ``dataset.json`` (a run's database is all of its
+    submaps, its queries those strictly inside a square region, as the protocol says); with
+    neither, every submap is both a database and a query submap.
 
     Raises:
         DatasetError: the folder does not hold at least two runs.
     """
-    from model.data.layout import load_submap, read_runs
+    from model.data.layout import load_submap, read_dataset_json, read_runs
 
     dataset_dir = Path(dataset_dir)
     split = _protocol_split(dataset_dir)
     if split is None:
         runs = read_runs(dataset_dir)
-        split = {name: (subs, subs) for name, subs in runs.items()}
+        meta = read_dataset_json(dataset_dir) or {}
+        regions = meta.get("test_regions")
+        if regions:
+            split = {name: (subs, [s for s in subs if in_test_region(s.northing, s.easting,
+                                                                     regions)])
+                     for name, subs in runs.items()}
+        else:
+            log.warning("%s: no test regions known; every submap is a query", dataset_dir)
+            split = {name: (subs, subs) for name, subs in runs.items()}
     out = []
     cache: dict[Path, np.ndarray] = {}
 
@@ -378,6 +388,12 @@ def load_eval_runs(dataset_dir: str | Path) -> list[EvalRun]:
     if len(out) < 2:
         raise DatasetError(f"{dataset_dir}: expected at least 2 test runs, found {len(out)}")
     return out
+
+
+def in_test_region(northing: float, easting: float, regions: Sequence[dict]) -> bool:
+    """Inside one of the squares ``{northing, easting, half_width}`` (strict inequalities)."""
+    return any(abs(northing - r["northing"]) < r["half_width"]
+               and abs(easting - r["easting"]) < r["half_width"] for r in regions)
 
 
 def _protocol_split(dataset_dir: Path) -> dict | None:

@@ -222,6 +222,16 @@ def test_report_files_and_merge(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
+def test_test_regions_are_open_squares():
+    from model.evaluate import in_test_region
+
+    regions = [{"northing": 0.0, "easting": 0.0, "half_width": 10.0},
+               {"northing": 100.0, "easting": 50.0, "half_width": 5.0}]
+    assert in_test_region(9.99, -9.99, regions) and in_test_region(104, 46, regions)
+    assert not in_test_region(10.0, 0.0, regions)  # strict: the border is outside
+    assert not in_test_region(50.0, 25.0, regions)
+
+
 def test_markdown_cells():
     models = {"m": {"settings": {"none": {"recall_at_1": 81.04, "recall_at_1pct": 92.2}}}}
     assert "| m | 81.0 / 92.2 |" in markdown_table(models)
@@ -270,6 +280,9 @@ def _write_dataset(root: Path, n_runs=3, n_places=8, seed=0) -> Path:
             cloud.astype("<f8").tofile(run / "pointcloud_20m" / f"{ts}.bin")
             rows.append((ts, 50.0 * i + r, 0.0, None))
         write_locations(run / "pointcloud_locations_20m.csv", rows)
+    # one test region holding places 0-3 (northing 0 to 152 m): only they are queries
+    region = {"northing": 75.0, "easting": 0.0, "half_width": 100.0}
+    (root / "dataset.json").write_text(json.dumps({"test_regions": [region]}))
     return root
 
 
@@ -287,7 +300,7 @@ def test_cli_writes_the_report(tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())
     sc = res["models"]["scancontext"]["settings"]
     assert set(sc) == {"none", "yaw:90", "so3"}
-    assert sc["none"]["n_pairs"] == 6 and sc["none"]["n_queries_evaluated"] == 6 * 8
+    assert sc["none"]["n_pairs"] == 6 and sc["none"]["n_queries_evaluated"] == 6 * 4
     assert sc["none"]["recall_at_1"] == 100.0 and sc["yaw:90"]["recall_at_1"] > 80.0
     assert "pointnetvlad" in res["models"]
     assert (out / "recall.png").is_file()
