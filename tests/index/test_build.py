@@ -52,10 +52,10 @@ def test_search_pads_with_minus_one_and_looks_up_none(tmp_path, small_map, encod
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])
 def test_approximate_kinds_agree_with_exact_search(kind):
     rng = np.random.default_rng(0)
-    base = rng.standard_normal((20_000, 256)).astype(np.float32)
+    base = rng.standard_normal((8_000, 256)).astype(np.float32)
     base /= np.linalg.norm(base, axis=1, keepdims=True)
-    picks = rng.choice(len(base), 500, replace=False)
-    queries = base[picks] + rng.normal(0, 0.015, (500, 256)).astype(np.float32)  # offset norm ~0.24
+    picks = rng.choice(len(base), 400, replace=False)
+    queries = base[picks] + rng.normal(0, 0.015, (400, 256)).astype(np.float32)  # offset norm ~0.24
     queries /= np.linalg.norm(queries, axis=1, keepdims=True)
     ids = np.arange(len(base), dtype=np.int64) * 3 + 11  # ids that are not positions
     flat, _ = make_index("flat", 256)

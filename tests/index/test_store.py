@@ -155,3 +155,18 @@ def test_concurrent_searches_and_lookups_agree(built, encoder):
     for t in threads:
         t.join()
     assert not errors
+
+
+@pytest.mark.parametrize("exchange", [True, False])
+def test_replace_dir_swaps_in_the_new_index(tmp_path, small_map, encoder, monkeypatch, exchange):
+    from index import atomic
+
+    if not exchange:  # file systems or kernels without renameat2: two renames
+        monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)
+    map_dir, _ = small_map
+    first = build_index(map_dir, tmp_path / "idx", encoder, progress=False)
+    reader = MapIndex.open(tmp_path / "idx")  # an open reader keeps working on the old build
+    remove_from_index(tmp_path / "idx", [0])
+    assert MapIndex.open(tmp_path / "idx").index_id != first["index_id"]
+    assert len(reader) == 16 and reader.get(0) is not None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["idx", "map"]

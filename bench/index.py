@@ -1,0 +1,172 @@
+"""Map-index benchmark: end-to-end build throughput, and search latency and recall by size.
+
+    .venv/bin/python bench/index.py                 # build on the small simulated map, 10k and 100k
+    .venv/bin/python bench/index.py --million       # also 1M stored descriptors (HNSW build ~10 min)
+    .venv/bin/python bench/index.py --skip-build    # search part only
+
+Search uses random unit vectors as stored descriptors and queries a small step from stored
+ones (offset norm ~0.2, as a re-visit is; see docs/measured.md), one query at a time.
+Writes bench/results/index.json (sizes already there are kept unless measured again).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "bench" / "results" / "index.json"
+SIZES = {"10k": 10_000, "100k": 100_000, "1M": 1_000_000}
+
+
+def bench_build(runs: int, batch_size: int, workers: int) -> dict:
+    """Build an index of the small simulated map with the default encoder; compare with the encoder alone."""
+    from index.build import build_index, load_cloud
+    from index.sources import read_map
+    from model.data.synth import synthesize
+    from model.encoder import Encoder
+    from model.preprocess import PrepareConfig
+
+    encoder = Encoder.from_pretrained(weights=None)
+    with tempfile.TemporaryDirectory() as tmp:
+        synthesize(Path(tmp) / "map", size="small", runs=runs, seed=0)
+        summary = build_index(Path(tmp) / "map", Path(tmp) / "idx", encoder, batch_size=batch_size,
+                              workers=workers, progress=True)
+        # the encoder's own batch throughput on the same, already prepared clouds
+        _, items = read_map(Path(tmp) / "map")
+        clouds = np.stack([load_cloud(it, PrepareConfig()) for it in items])
+        t = time.perf_counter()
+        for start in range(0, len(clouds), batch_size):
+            encoder.encode(clouds[start:start + batch_size])
+        alone = len(clouds) / (time.perf_counter() - t)
+    return {
+        "submaps": summary["count"], "batch_size": batch_size, "workers": workers,
+        # end to end: listing the map, reading, preprocessing, encoding, FAISS, SQLite, swap-in
+        "build_submaps_per_s": round(summary["count"] / summary["total_s"], 3),
+        "pipeline_submaps_per_s": summary["submaps_per_s"], "build_total_s": summary["total_s"],
+        "encoder_alone_submaps_per_s": round(alone, 3),
+        "build_vs_encoder": round(summary["count"] / summary["total_s"] / alone, 3),
+        "encoder_busy_during_build": summary["encoder_busy"],
+        "load_average_1m": round(os.getloadavg()[0], 2),
+    }
+
+
+def unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def timed_single(index, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per-query latencies (ms) and top-1 ids, one query per search call, on one OpenMP thread.
+
+    One thread per query is how a server answers (parallel over requests, not inside one);
+    an OpenMP team for a single query mostly measures thread wake-ups on a busy machine.
+    """
+    import faiss
+
+    ms = np.empty(len(queries))
+    top = np.empty(len(queries), np.int64)
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        for i in range(len(queries)):
+            t = time.perf_counter()
+            _, ids = index.search(queries[i:i + 1], k)
+            ms[i] = (time.perf_counter() - t) * 1e3
+            top[i] = ids[0, 0]
+    finally:
+        faiss.omp_set_num_threads(threads)
+    return ms, top
+
+
+def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict:
+    from index.kinds import make_index
+
+    rng = np.random.default_rng(seed)
+    base = np.empty((n, 256), np.float32)
+    for start in range(0, n, 100_000):  # in slices, to bound temporary float64 memory
+        base[start:start + 100_000] = unit(rng.standard_normal((min(100_000, n - start), 256)))
+    picks = rng.choice(n, n_queries, replace=False)
+    # per-coordinate sigma 0.0125 in 256-d: offset norm ~0.2
+    queries = unit(base[picks] + rng.normal(0, 0.0125, (n_queries, 256)).astype(np.float32))
+    ids = np.arange(n, dtype=np.int64)
+
+    flat, _ = make_index("flat", 256)
+    flat.add_with_ids(base, ids)
+    _, exact = flat.search(queries, 1)  # batched ground truth (BLAS), not timed
+    flat_ms, flat_top = timed_single(flat, queries[:flat_timed])
+    assert (flat_top == exact[:flat_timed, 0]).all()
+    del flat
+
+    t = time.perf_counter()
+    hnsw, params = make_index("hnsw", 256)
+    hnsw.add_with_ids(base, ids)
+    build_s = time.perf_counter() - t
+    timed_single(hnsw, queries[:50])  # warm-up
+    hnsw_ms, hnsw_top = timed_single(hnsw, queries)
+    return {
+        "stored": n, "queries": n_queries, "flat_timed_queries": flat_timed,
+        "query_offset_norm": round(float(np.linalg.norm(queries - base[picks], axis=1).mean()), 3),
+        "flat_ms_p50": round(float(np.percentile(flat_ms, 50)), 3),
+        "flat_ms_p99": round(float(np.percentile(flat_ms, 99)), 3),
+        "hnsw_ms_p50": round(float(np.percentile(hnsw_ms, 50)), 3),
+        "hnsw_ms_p99": round(float(np.percentile(hnsw_ms, 99)), 3),
+        "hnsw_recall_at_1": round(float((hnsw_top == exact[:, 0]).mean()), 4),
+        "hnsw_build_s": round(build_s, 1), "hnsw_params": params,
+        "load_average_1m": round(os.getloadavg()[0], 2),  # other work on the machine inflates p99
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--million", action="store_true", help="also measure 1M stored descriptors")
+    p.add_argument("--only", choices=list(SIZES), nargs="*", help="measure only these sizes")
+    p.add_argument("--skip-build", action="store_true", help="skip the build-throughput part")
+    p.add_argument("--runs", type=int, default=1, help="runs of the small simulated map (default 1)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--queries", type=int, default=1000)
+    args = p.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+
+    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    results.setdefault("sizes", {})
+    results["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(),
+                          "faiss": __import__("faiss").__version__}
+    if not args.skip_build:
+        build = bench_build(args.runs, args.batch_size, args.workers)
+        results["build"] = build
+        results["build_submaps_per_s"] = build["build_submaps_per_s"]
+    sizes = args.only or [s for s in SIZES if s != "1M" or args.million]
+    for name in sizes:
+        n = SIZES[name]
+        flat_timed = args.queries if n <= 100_000 else min(args.queries, 200)  # exact 1M: ~0.1 s each
+        results["sizes"][name] = bench_search(n, args.queries, flat_timed)
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(results, indent=2) + "\n")  # after each size: 1M takes long
+
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    results["measured_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+    if "build" in results:
+        b = results["build"]
+        print(f"build: {b['submaps']} submaps at {b['build_submaps_per_s']} submaps/s end to end; encoder alone "
+              f"{b['encoder_alone_submaps_per_s']}/s (ratio {b['build_vs_encoder']}, target >= 0.8)")
+    print(f"{'size':>6} {'flat p50':>9} {'flat p99':>9} {'hnsw p50':>9} {'hnsw p99':>9} {'recall@1':>9} {'build s':>8}")
+    for name, r in results["sizes"].items():
+        print(f"{name:>6} {r['flat_ms_p50']:9.3f} {r['flat_ms_p99']:9.3f} {r['hnsw_ms_p50']:9.3f} "
+              f"{r['hnsw_ms_p99']:9.3f} {r['hnsw_recall_at_1']:9.4f} {r['hnsw_build_s']:8.1f}")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
