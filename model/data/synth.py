@@ -102,11 +102,11 @@ def _run_name(r: int) -> str:
 def _trajectory(town: Town, config: SynthConfig, seed: int, r: int) -> Trajectory:
     rng = np.random.default_rng([seed, 200 + r])
     length = config.window + config.submap_spacing * config.min_submaps
-    route, through_anchors = plan_route(town, list(config.anchors), length, rng)
+    route, first_anchor, through_anchors = plan_route(town, list(config.anchors), length, rng)
     if r % 2:  # every other run drives its route backwards: the same streets, opposite headings
         total = sum(float(np.linalg.norm(town.node_xy(*b) - town.node_xy(*a)))
                     for a, b in zip(route[:-1], route[1:], strict=True))
-        route, through_anchors = route[::-1], total
+        route, through_anchors = route[::-1], total - first_anchor
     spacing = config.submap_spacing / config.scans_per_spacing
     traj = drive(town, route, spacing, rng, T0_US + r * DAY_US + int(rng.integers(0, 3_600_000_000)),
                  speed=float(rng.uniform(7.0, 11.0)))
@@ -223,15 +223,15 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
     town = Town(config.town, seed)
     trajs = [_trajectory(town, config, seed, r) for r in range(config.runs)]
     regions = test_regions(town, config)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=sum(len(t.s) for t in trajs), unit="scan", desc=f"rpr-data synth {size}")
     out_dir = Path(out_dir)
     per_run = {}
+    bar = None
     try:
         with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=sum(len(t.s) for t in trajs), unit="scan", desc=f"rpr-data synth {size}")
             for r, traj in enumerate(trajs):
                 per_run[_run_name(r)] = _simulate_run(town, config, seed, r, traj, tmp / _run_name(r), bar)
                 log.info("run %s: %s", _run_name(r), per_run[_run_name(r)])

@@ -58,11 +58,12 @@ def _step_towards(node, target, last, shape, rng):
 
 
 def plan_route(town: Town, anchors: list[tuple[int, int]], min_length: float, rng: np.random.Generator
-               ) -> tuple[list[tuple[int, int]], float]:
+               ) -> tuple[list[tuple[int, int]], float, float]:
     """Intersections a run drives through: all anchors (shuffled), then on to ``min_length``.
 
     Returns:
-        the intersections, and the route's length (metres) when it reached its last anchor.
+        the intersections, and the route's length (metres) when it reached its first and its
+        last anchor.
     """
     shape = (len(town.xs), len(town.ys))
     order = [anchors[k] for k in rng.permutation(len(anchors))]
@@ -76,13 +77,15 @@ def plan_route(town: Town, anchors: list[tuple[int, int]], min_length: float, rn
         if targets and rng.random() < 0.5:
             targets.append((int(rng.integers(shape[0])), int(rng.integers(shape[1]))))
         targets.append(a)
-    anchors_done = 0.0
+    anchors_done, first_done = 0.0, None
     while targets or length < min_length:
         if not targets:
             anchors_done = anchors_done or length
             targets.append((int(rng.integers(shape[0])), int(rng.integers(shape[1]))))
         target = targets[0]
         if tuple(node) == tuple(target):
+            if first_done is None:
+                first_done = length
             targets.pop(0)
             continue
         move = _step_towards(node, target, last, shape, rng)
@@ -90,7 +93,7 @@ def plan_route(town: Town, anchors: list[tuple[int, int]], min_length: float, rn
         length += float(np.linalg.norm(town.node_xy(*nxt) - town.node_xy(*node)))
         route.append(nxt)
         node, last = nxt, move
-    return route, anchors_done or length
+    return route, first_done or 0.0, anchors_done or length
 
 
 def drive(town: Town, route: list[tuple[int, int]], spacing: float, rng: np.random.Generator,
