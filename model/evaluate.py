@@ -337,76 +337,59 @@ def evaluate_settings(
 # --------------------------------------------------------------------------- data
 
 
-def load_eval_runs(dataset_dir: str | Path) -> list[EvalRun]:
-    """The test runs of a PointNetVLAD-layout folder, with their clouds read into memory.
+def runs_from_sets(sets: dict, root: str | Path) -> list[EvalRun]:
+    """The test runs of an evaluation-sets dict of ``model.data.sets``, clouds read into memory.
 
-    Database and queries come from ``model.data.sets`` when it offers them (a function
-    ``evaluation_sets(dataset_dir) -> {run: (database submaps, query submaps)}``); otherwise
-    from the test regions in the folder's ``dataset.json`` (a run's database is all of its
-    submaps, its queries those strictly inside a square region, as the protocol says); with
-    neither, every submap is both a database and a query submap.
-
-    Raises:
-        DatasetError: the folder does not hold at least two runs.
+    Args:
+        sets: ``{"runs", "database": [[entry] per run], "queries": [[entry] per run]}``, each
+            entry with ``run``, ``timestamp``, ``file`` (relative to ``root``), ``northing``,
+            ``easting``. True matches are recomputed here from the positions (25 m).
+        root: the folder the entries' files are relative to.
     """
-    from model.data.layout import load_submap, read_dataset_json, read_runs
+    from model.data.layout import load_submap
 
-    dataset_dir = Path(dataset_dir)
-    split = _protocol_split(dataset_dir)
-    if split is None:
-        runs = read_runs(dataset_dir)
-        meta = read_dataset_json(dataset_dir) or {}
-        regions = meta.get("test_regions")
-        if regions:
-            split = {name: (subs, [s for s in subs if in_test_region(s.northing, s.easting,
-                                                                     regions)])
-                     for name, subs in runs.items()}
-        else:
-            log.warning("%s: no test regions known; every submap is a query", dataset_dir)
-            split = {name: (subs, subs) for name, subs in runs.items()}
+    root = Path(root)
+    cache: dict[str, np.ndarray] = {}
+
+    def cloud(e: dict) -> np.ndarray:
+        if e["file"] not in cache:
+            cache[e["file"]] = load_submap(root / e["file"])
+        return cache[e["file"]]
+
+    def xy(entries: list[dict]) -> np.ndarray:
+        return np.array([[e["northing"], e["easting"]] for e in entries]).reshape(-1, 2)
+
     out = []
-    cache: dict[Path, np.ndarray] = {}
-
-    def cloud(s) -> np.ndarray:
-        if s.path not in cache:
-            cache[s.path] = load_submap(s)
-        return cache[s.path]
-
-    for name in sorted(split):
-        db, qs = split[name]
-        out.append(
-            EvalRun(
-                name=name,
-                database=[cloud(s) for s in db],
-                database_keys=[f"{s.run}/{s.timestamp}" for s in db],
-                database_xy=np.array([[s.northing, s.easting] for s in db]).reshape(-1, 2),
-                queries=[cloud(s) for s in qs],
-                query_keys=[f"{s.run}/{s.timestamp}" for s in qs],
-                query_xy=np.array([[s.northing, s.easting] for s in qs]).reshape(-1, 2),
-            )
-        )
+    for name, db, qs in zip(sets["runs"], sets["database"], sets["queries"], strict=True):
+        out.append(EvalRun(
+            name=name,
+            database=[cloud(e) for e in db],
+            database_keys=[f"{e['run']}/{e['timestamp']}" for e in db],
+            database_xy=xy(db),
+            queries=[cloud(e) for e in qs],
+            query_keys=[f"{e['run']}/{e['timestamp']}" for e in qs],
+            query_xy=xy(qs),
+        ))
     if len(out) < 2:
-        raise DatasetError(f"{dataset_dir}: expected at least 2 test runs, found {len(out)}")
+        raise DatasetError(f"{root}: expected at least 2 test runs, found {len(out)}")
     return out
 
 
-def in_test_region(northing: float, easting: float, regions: Sequence[dict]) -> bool:
-    """Inside one of the squares ``{northing, easting, half_width}`` (strict inequalities)."""
-    return any(abs(northing - r["northing"]) < r["half_width"]
-               and abs(easting - r["easting"]) < r["half_width"] for r in regions)
+def load_eval_runs(dataset_dir: str | Path) -> dict[str, list[EvalRun]]:
+    """The test sets of a dataset folder: ``{set name: runs}``.
 
+    One of this project's datasets gives ``{"test": runs}`` (test regions from its
+    ``dataset.json``); the real benchmark's folder (holding ``oxford/``) gives ``test_oxford``
+    and, with the in-house data, ``test_business``, ``test_residential``, ``test_university``.
+    Sets come from ``model.data.sets``, which follows the protocol's run indices and regions.
+    """
+    from model.data import sets
 
-def _protocol_split(dataset_dir: Path) -> dict | None:
-    """``{run: (database submaps, query submaps)}`` from ``model.data.sets``, if it offers one."""
-    try:
-        from model.data import sets
-    except ImportError:
-        return None
-    fn = getattr(sets, "evaluation_sets", None)
-    if fn is None:
-        return None
-    result = fn(dataset_dir)
-    return {name: (list(v[0]), list(v[1])) for name, v in result.items()}
+    dataset_dir = Path(dataset_dir)
+    if sets.is_benchmark_root(dataset_dir):
+        found = sets.benchmark_sets(dataset_dir)
+        return {k: runs_from_sets(v, dataset_dir) for k, v in found.items() if k.startswith("test")}
+    return {"test": runs_from_sets(sets.dataset_sets(dataset_dir)["test"], dataset_dir)}
 
 
 # --------------------------------------------------------------------------- report

@@ -5,7 +5,9 @@
              [--kitti ROOT] [--seed S] [--tag T]
 
 Results accumulate in ``OUT/results.json`` (one model per call is fine); ``results.md`` and
-``recall.png`` are rewritten from all of them each time.
+``recall.png`` are rewritten from all of them each time. On the real benchmark's folder (one
+holding ``oxford/``) each test set gets its own report in ``OUT/<set>/`` (``test_oxford``,
+``test_business``, ...).
 """
 
 from __future__ import annotations
@@ -94,9 +96,17 @@ def run(args: argparse.Namespace) -> dict:
     methods = [build_method(m, weights_for(m), args.tag) for m in models]
     results: dict = {"seed": args.seed, "protocol": {"top_k": 25, "match_radius_m": 25.0}}
     if args.data is not None:
-        runs = load_eval_runs(args.data)
-        results["dataset"] = str(args.data)
-        results["models"] = evaluate_settings(methods, runs, rotations, seed=args.seed)
+        test_sets = load_eval_runs(args.data)
+        for set_name, runs in test_sets.items():
+            if set_name == "test":  # one of our datasets: the report goes into --out itself
+                continue
+            sub = {**results, "dataset": f"{args.data} ({set_name})",
+                   "models": evaluate_settings(methods, runs, rotations, seed=args.seed)}
+            write_report(sub, args.out / set_name)
+        if "test" in test_sets:
+            results["dataset"] = str(args.data)
+            results["models"] = evaluate_settings(methods, test_sets["test"], rotations,
+                                                  seed=args.seed)
     if args.kitti is not None:
         clouds = load_kitti_mini(args.kitti)
         results["kitti_mini"] = {
@@ -157,10 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     except RprError as exc:
         print(f"rpr-eval: error [{exc.code}]: {exc}", file=sys.stderr)
         return 2
-    md = (args.out / "results.md").read_text()
-    print(md)
-    print(f"wrote {args.out / 'results.json'}, {args.out / 'results.md'}"
-          + (f", {args.out / 'recall.png'}" if results.get("models") else ""))
+    for md in [args.out / "results.md", *sorted(args.out.glob("*/results.md"))]:
+        if md.is_file() and (md.parent != args.out or results.get("models")
+                             or results.get("kitti_mini")):
+            print(md.read_text())
+            print(f"wrote {md.parent}/results.json, results.md, recall.png")
     return 0
 
 

@@ -222,16 +222,6 @@ def test_report_files_and_merge(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
-def test_test_regions_are_open_squares():
-    from model.evaluate import in_test_region
-
-    regions = [{"northing": 0.0, "easting": 0.0, "half_width": 10.0},
-               {"northing": 100.0, "easting": 50.0, "half_width": 5.0}]
-    assert in_test_region(9.99, -9.99, regions) and in_test_region(104, 46, regions)
-    assert not in_test_region(10.0, 0.0, regions)  # strict: the border is outside
-    assert not in_test_region(50.0, 25.0, regions)
-
-
 def test_markdown_cells():
     models = {"m": {"settings": {"none": {"recall_at_1": 81.04, "recall_at_1pct": 92.2}}}}
     assert "| m | 81.0 / 92.2 |" in markdown_table(models)
