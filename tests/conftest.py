@@ -17,3 +17,15 @@ def kitti_mini() -> Path:
     if not (KITTI_MINI / "sequences").is_dir():
         pytest.skip(f"real KITTI scans not found at {KITTI_MINI} (the project's ../shared/data)")
     return KITTI_MINI
+
+
+@pytest.fixture(scope="session")
+def small_town(tmp_path_factory) -> Path:
+    """The small simulated town (3 runs, ~150 submaps) with its sets, made once per session."""
+    from model.data.sets import write_sets
+    from model.data.synth import synthesize
+
+    root = tmp_path_factory.mktemp("town") / "small"
+    synthesize(root, size="small", seed=0)
+    write_sets(root)
+    return root
