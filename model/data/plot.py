@@ -38,7 +38,7 @@ def plot_town(town: Town, trajectories: list[Trajectory], dataset_dir: str | Pat
         ax.scatter(t[:, 0], t[:, 1], s=4, c="tab:green", lw=0, label="trees")
     colors = plt.cm.tab10(np.arange(len(trajectories)) % 10)
     for (name, submaps), traj, color in zip(runs.items(), trajectories, colors, strict=False):
-        ax.plot(traj.xy[:, 0], traj.xy[:, 1], color=color, lw=1.2, label=name)
+        ax.plot(traj.xy[:, 0], traj.xy[:, 1], color=color, lw=max(3.5 - 1.0 * len(ax.lines), 1.0), label=name)
         ax.annotate("", xy=traj.xy[min(12, len(traj.xy) - 1)], xytext=traj.xy[0],
                     arrowprops={"arrowstyle": "->", "color": color, "lw": 2})
         e = np.array([m.easting for m in submaps])
