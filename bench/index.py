@@ -40,21 +40,30 @@ def bench_build(runs: int, batch_size: int, workers: int) -> dict:
     encoder = Encoder.from_pretrained(weights=None)
     with tempfile.TemporaryDirectory() as tmp:
         synthesize(Path(tmp) / "map", size="small", runs=runs, seed=0)
-        summary = build_index(Path(tmp) / "map", Path(tmp) / "idx", encoder, batch_size=batch_size,
-                              workers=workers, progress=True)
-        # the encoder's own batch throughput on the same, already prepared clouds
         _, items = read_map(Path(tmp) / "map")
         clouds = np.stack([load_cloud(it, PrepareConfig()) for it in items])
-        t = time.perf_counter()
-        for start in range(0, len(clouds), batch_size):
-            encoder.encode(clouds[start:start + batch_size])
-        alone = len(clouds) / (time.perf_counter() - t)
+        encoder.encode(clouds[:2])  # warm-up: the first forward pass pays one-off allocation costs
+
+        def encoder_alone() -> float:
+            """The encoder's own batch throughput on the same, already prepared clouds."""
+            t = time.perf_counter()
+            for start in range(0, len(clouds), batch_size):
+                encoder.encode(clouds[start:start + batch_size])
+            return len(clouds) / (time.perf_counter() - t)
+
+        # alone, build, alone: the machine is shared, so bracket the build by two references
+        before = encoder_alone()
+        summary = build_index(Path(tmp) / "map", Path(tmp) / "idx", encoder, batch_size=batch_size,
+                              workers=workers, progress=True)
+        after = encoder_alone()
+    alone = (before + after) / 2
     return {
         "submaps": summary["count"], "batch_size": batch_size, "workers": workers,
         # end to end: listing the map, reading, preprocessing, encoding, FAISS, SQLite, swap-in
         "build_submaps_per_s": round(summary["count"] / summary["total_s"], 3),
         "pipeline_submaps_per_s": summary["submaps_per_s"], "build_total_s": summary["total_s"],
         "encoder_alone_submaps_per_s": round(alone, 3),
+        "encoder_alone_before_after": [round(before, 3), round(after, 3)],
         "build_vs_encoder": round(summary["count"] / summary["total_s"] / alone, 3),
         "encoder_busy_during_build": summary["encoder_busy"],
         "load_average_1m": round(os.getloadavg()[0], 2),
@@ -131,6 +140,7 @@ def main() -> None:
     p.add_argument("--million", action="store_true", help="also measure 1M stored descriptors")
     p.add_argument("--only", choices=list(SIZES), nargs="*", help="measure only these sizes")
     p.add_argument("--skip-build", action="store_true", help="skip the build-throughput part")
+    p.add_argument("--skip-search", action="store_true", help="skip the search part")
     p.add_argument("--runs", type=int, default=1, help="runs of the small simulated map (default 1)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--workers", type=int, default=2)
@@ -146,7 +156,7 @@ def main() -> None:
         build = bench_build(args.runs, args.batch_size, args.workers)
         results["build"] = build
         results["build_submaps_per_s"] = build["build_submaps_per_s"]
-    sizes = args.only or [s for s in SIZES if s != "1M" or args.million]
+    sizes = [] if args.skip_search else args.only or [s for s in SIZES if s != "1M" or args.million]
     for name in sizes:
         n = SIZES[name]
         flat_timed = args.queries if n <= 100_000 else min(args.queries, 200)  # exact 1M: ~0.1 s each

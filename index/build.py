@@ -205,7 +205,7 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
                dynamic_ncols=True)
     t0 = time.perf_counter()
     encode_s = 0.0
-    chunk_no = len(list(work_dir.glob("chunk-*.npz")))
+    chunk_no = len(list(work_dir.glob("chunk-??????.npz")))
 
     def flush(batch: list[tuple[str, np.ndarray]]) -> None:
         nonlocal encode_s, chunk_no
@@ -318,7 +318,7 @@ def _load_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig) -> d
         shutil.rmtree(work_dir, ignore_errors=True)
         return {}
     done: dict[str, np.ndarray] = {}
-    for chunk in sorted(work_dir.glob("chunk-*.npz")):
+    for chunk in sorted(work_dir.glob("chunk-??????.npz")):
         try:
             with np.load(chunk, allow_pickle=False) as z:
                 done.update(zip(z["keys"].tolist(), z["descriptors"], strict=True))

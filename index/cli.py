@@ -18,9 +18,9 @@ EXIT_VERIFY_FAILED = 1
 
 MAP_HELP = """\
 MAP_DIR layouts:
-  submaps     <run>/pointcloud_locations_20m.csv (timestamp,northing,easting[,heading]),
+  submaps     <run>/pointcloud_locations_20m.csv (timestamp,northing,easting[,heading])
+              and <run>/pointcloud_20m/<timestamp>.bin (4096x3 float64, benchmark form);
               stored as x = easting, y = northing, yaw = heading
-              and <run>/pointcloud_20m/<timestamp>.bin (4096x3 float64, benchmark form)
   poses.csv   a folder of scans with poses.csv: header, then one row per scan with
               file (or id: name, relative path or stem), x, y, z and either qw,qx,qy,qz
               or yaw (radians); optional timestamp (integer) and run. Scan format from the

@@ -136,7 +136,7 @@ class MapIndex:
 
     def metadata(self, ids: Iterable[int]) -> list[SubmapRecord | None]:
         """Records for ``ids`` in the same order (None for -1 padding or unknown ids)."""
-        ids = [int(i) for i in np.asarray(list(ids) if not isinstance(ids, np.ndarray) else ids).ravel()]
+        ids = np.asarray(ids if isinstance(ids, np.ndarray) else list(ids), dtype=np.int64).ravel().tolist()
         found = self._meta.lookup(ids)
         return [found.get(i) for i in ids]
 

@@ -134,3 +134,15 @@ def test_resume_ignores_work_of_other_weights(tmp_path, small_map):
     other = HistogramEncoder(seed=1)  # another weights digest
     summary = build_index(map_dir, out, other, batch_size=4, progress=False)
     assert summary["resumed"] == 0 and other.encoded == 16
+
+
+def test_resume_skips_a_chunk_cut_short(tmp_path, small_map):
+    map_dir, _ = small_map
+    out = tmp_path / "idx"
+    with pytest.raises(RuntimeError):
+        build_index(map_dir, out, FailingEncoder(fail_at=3), batch_size=4, progress=False)
+    chunks = sorted(work_dir_for(out).glob("chunk-*.npz"))
+    chunks[1].write_bytes(chunks[1].read_bytes()[:100])  # as if killed while writing
+    again = HistogramEncoder()
+    summary = build_index(map_dir, out, again, batch_size=4, progress=False)
+    assert summary["resumed"] == 4 and again.encoded == 12 and summary["count"] == 16
