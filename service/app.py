@@ -113,6 +113,13 @@ def _load_encoder(weights: Path | None):
     return Encoder.from_pretrained(weights=str(weights) if weights else None)
 
 
+def _warm_up(encoder) -> None:
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(int(getattr(encoder, "n_points", 4096)), 3))
+    cloud = (cloud - cloud.mean(axis=0)) / np.linalg.norm(cloud - cloud.mean(axis=0), axis=1).max()
+    encoder.encode(cloud[None])
+
+
 def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
     """Build the application.
 
@@ -133,6 +140,7 @@ def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
         rt.weights_source = str(getattr(rt.encoder, "source", settings.weights or "default"))
         rt.index = _open_index(settings.index_dir, rt.encoder)
         rt.pool = ThreadPoolExecutor(settings.prepare_threads, thread_name_prefix="rpr-prepare")
+        await rt.run(_warm_up, rt.encoder)  # the first forward pass is slow; pay it before serving
         rt.batcher = MicroBatcher(rt.encoder.encode, max_batch=settings.max_batch,
                                   max_wait_s=settings.max_wait_ms / 1e3, max_queue=settings.queue_size,
                                   on_batch=rt.metrics.observe_batch)
