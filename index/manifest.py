@@ -23,8 +23,10 @@ FORMAT_VERSION = 1
 def package_version() -> str:
     try:
         return importlib_metadata.version("rpr")
-    except importlib_metadata.PackageNotFoundError:
-        return "0+unknown"
+    except importlib_metadata.PackageNotFoundError:  # running from a checkout, not installed
+        import model
+
+        return getattr(model, "__version__", "0+unknown")
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
