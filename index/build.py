@@ -220,6 +220,8 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
         chunk_no += 1
         done.update(zip((k for k, _ in batch), out, strict=True))
         bar.update(len(batch))
+        # tqdm shows s/submap below one a second; say submaps/s always
+        bar.set_postfix_str(f"{(bar.n - resumed) / (time.perf_counter() - t0):.2f} submaps/s")
 
     try:
         batch: list[tuple[str, np.ndarray]] = []

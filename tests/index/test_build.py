@@ -16,9 +16,10 @@ def _noisy_rotated(cloud: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return q[rng.permutation(len(q))]
 
 
-def test_round_trip_rotated_queries_find_their_own_submap(tmp_path, small_map, encoder):
+@pytest.mark.parametrize("workers", [0, 2])
+def test_round_trip_rotated_queries_find_their_own_submap(tmp_path, small_map, encoder, workers):
     map_dir, clouds = small_map
-    summary = build_index(map_dir, tmp_path / "idx", encoder, batch_size=5, workers=2, progress=False)
+    summary = build_index(map_dir, tmp_path / "idx", encoder, batch_size=5, workers=workers, progress=False)
     assert summary["count"] == len(clouds) == 16
     assert summary["kind"] == "flat" and "auto" in summary["kind_reason"]
     idx = MapIndex.open(tmp_path / "idx", expected_weights_digest=encoder.weights_digest)
