@@ -19,6 +19,7 @@ from collections import deque
 from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Protocol
 
 import numpy as np
@@ -164,12 +165,10 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
         new_index.add_with_ids(kept_vectors, stored[keep])
     kept_records = [r for r in records if r.id not in drop]
 
-    class _Stored:  # the manifest keeps the encoder that made the descriptors
-        spec = DescriptorSpec.from_dict(manifest["spec"])
-        weights_digest = manifest["encoder"]["weights_digest"]
-        config = manifest["encoder"]["config"]
-
-    new_manifest = _commit(index_dir, new_index, kept_records, encoder=_Stored, kind=manifest["kind"],
+    # the new manifest names the encoder that made the stored descriptors
+    made_by = SimpleNamespace(spec=DescriptorSpec.from_dict(manifest["spec"]), config=manifest["encoder"]["config"],
+                              weights_digest=manifest["encoder"]["weights_digest"])
+    new_manifest = _commit(index_dir, new_index, kept_records, encoder=made_by, kind=manifest["kind"],
                            params=params or manifest["params"], next_id=manifest["next_id"],
                            sources=manifest.get("sources", []), preprocess=manifest.get("preprocess", {}))
     return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
