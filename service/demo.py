@@ -124,11 +124,11 @@ def run_queries(url: str, dataset: Path, query_run: str, index_dir: Path, limit:
 
     with MapIndex.open(index_dir, expected_spec=None) as idx:
         stored = idx.records()
-    pos = np.array([[r.x, r.y] for r in stored])  # x = northing, y = easting
+    pos = np.array([[r.x, r.y] for r in stored])  # x = easting, y = northing, as the scan poses
     rows = []
     with httpx.Client(base_url=url, timeout=60) as client:
         for pose in read_scan_poses(dataset / query_run)[:limit]:
-            north, east = pose.y, pose.x  # scan poses are x = easting, y = northing
+            east, north = pose.x, pose.y
             r = client.post("/localize", params={"format": "kitti", "top_k": 25},
                             content=pose.path.read_bytes(),
                             headers={"content-type": "application/octet-stream"})
@@ -137,14 +137,14 @@ def run_queries(url: str, dataset: Path, query_run: str, index_dir: Path, limit:
                 continue
             body = r.json()
             ans = body["answer"]["position"]
-            dists = [math.hypot(m["position"]["x"] - north, m["position"]["y"] - east)
+            dists = [math.hypot(m["position"]["x"] - east, m["position"]["y"] - north)
                      for m in body["matches"]]
             rank = next((i + 1 for i, d in enumerate(dists) if d <= TRUE_MATCH_M), None)
-            nearest = stored[int(np.argmin(np.hypot(pos[:, 0] - north, pos[:, 1] - east)))]
+            nearest = stored[int(np.argmin(np.hypot(pos[:, 0] - east, pos[:, 1] - north)))]
             rows.append({
-                "scan": pose.timestamp, "true": (north, east), "answer": (ans["x"], ans["y"]),
-                "error_m": math.hypot(ans["x"] - north, ans["y"] - east), "rank": rank,
-                "nearest_m": math.hypot(nearest.x - north, nearest.y - east),
+                "scan": pose.timestamp, "true": (east, north), "answer": (ans["x"], ans["y"]),
+                "error_m": math.hypot(ans["x"] - east, ans["y"] - north), "rank": rank,
+                "nearest_m": math.hypot(nearest.x - east, nearest.y - north),
                 "heading_deg": None if nearest.yaw is None else _angle_deg(pose.yaw, nearest.yaw),
                 "ms": body["timings_ms"]["total"],
             })
@@ -153,7 +153,7 @@ def run_queries(url: str, dataset: Path, query_run: str, index_dir: Path, limit:
 
 def print_table(rows: list[dict], weights: str) -> None:
     print()
-    print(f"{'scan':>18} {'true N, E (m)':>17} {'answer N, E (m)':>17} {'error m':>8} "
+    print(f"{'scan':>18} {'true E, N (m)':>17} {'answer E, N (m)':>17} {'error m':>8} "
           f"{'rank<=25m':>9} {'map dist m':>10} {'d-heading':>9} {'ms':>6}")
     for r in rows:
         if "error" in r:

@@ -62,7 +62,7 @@ def npy_bytes(points: np.ndarray) -> bytes:
 
 
 def write_map(root: Path, seeds: list[int], run: str = "map_run") -> Path:
-    """A PointNetVLAD-layout map: one run, a submap per seed, 20 m apart along the x axis."""
+    """A PointNetVLAD-layout map: one run, a submap per seed, 20 m apart eastwards (the x axis)."""
     folder = root / run / "pointcloud_20m"
     folder.mkdir(parents=True)
     rows = ["timestamp,northing,easting"]
@@ -70,7 +70,7 @@ def write_map(root: Path, seeds: list[int], run: str = "map_run") -> Path:
         ts = 1_000_000 + i
         oxford = place_cloud(seed).astype("<f8")
         (folder / f"{ts}.bin").write_bytes(oxford.tobytes())
-        rows.append(f"{ts},{20.0 * i},{5.0}")
+        rows.append(f"{ts},{5.0},{20.0 * i}")  # timestamp, northing, easting
     (root / run / "pointcloud_locations_20m.csv").write_text("\n".join(rows) + "\n")
     return root
 
