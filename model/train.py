@@ -48,6 +48,7 @@ class AugmentConfig:
     removal_max: float = 0.1  # up to this share of points dropped (replaced by repeats)
     erase_probability: float = 0.5
     erase_scale: tuple[float, float] = (0.02, 0.2)  # share of the cloud's extent erased
+    yaw: bool = False  # random rotation about z: the non-invariant baseline needs it, RPR-Net does not
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,7 @@ class OptimConfig:
     val_every: int = 5
     seed: int = 0
     workers: int = 0
+    max_wall_minutes: float = 0.0  # stop (with a checkpoint) once training has run this long; 0: no limit
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class TrainConfig:
     """Everything a training run needs; written into every checkpoint's meta."""
 
     out_dir: str = "runs/rprnet"
+    model: str = "rprnet"  # or "pointnetvlad": the non-invariant baseline, trained the same way
     data: DataConfig = field(default_factory=DataConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -91,13 +94,17 @@ def config_from_dict(raw: dict) -> TrainConfig:
     """Validate a nested dict (from YAML) into a TrainConfig; unknown keys are named."""
     if not isinstance(raw, dict):
         raise ConfigError(f"a training config must be a mapping, found {type(raw).__name__}")
-    top = {"out_dir", "network", *_SECTIONS}
+    top = {"out_dir", "model", "network", *_SECTIONS}
     unknown = sorted(set(raw) - top)
     if unknown:
         raise ConfigError(f"unknown top-level keys {unknown}; expected some of {sorted(top)}")
     kwargs: dict = {}
     if "out_dir" in raw:
         kwargs["out_dir"] = str(raw["out_dir"])
+    if "model" in raw:
+        if raw["model"] not in ("rprnet", "pointnetvlad"):
+            raise ConfigError(f"model: expected 'rprnet' or 'pointnetvlad', found {raw['model']!r}")
+        kwargs["model"] = raw["model"]
     for name, cls in _SECTIONS.items():
         section = raw.get(name) or {}
         known = {f.name: f for f in dataclasses.fields(cls)}
@@ -220,6 +227,10 @@ def augment(cloud: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> 
         size = (hi - lo) * np.sqrt(rng.uniform(*cfg.erase_scale))
         corner = lo + rng.random(3) * (hi - lo - size)
         keep &= ~np.all((out >= corner) & (out <= corner + size), axis=1)
+    if cfg.yaw:
+        a = rng.uniform(-np.pi, np.pi)
+        c, s_ = np.cos(a), np.sin(a)
+        out = out @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]).T
     if keep.sum() < n // 2:  # never erase most of a cloud
         keep[:] = True
     kept = np.flatnonzero(keep)
@@ -327,15 +338,17 @@ def _load_clouds(paths: list[Path]) -> np.ndarray:
     return np.stack([load_submap(p) for p in paths])
 
 
-def validate(model: RPRNet, val_dir: str | Path, settings: tuple[str, ...] = ("none", "so3")) -> dict:
+def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, ...] = ("none", "so3")) -> dict:
     """Average recall of the current weights on a dataset's test sets, per rotation setting."""
+    from model.baselines.pointnetvlad import PointNetVLADEmbedder
     from model.evaluate import Method, evaluate_method, load_eval_runs
 
-    runs = load_eval_runs(val_dir)
-    enc = Encoder(model, source="training")
+    all_sets = load_eval_runs(val_dir)
+    runs = all_sets.get("test") or all_sets.get("test_oxford") or next(iter(all_sets.values()))
+    embed = Encoder(model, source="training").encode if isinstance(model, RPRNet) else PointNetVLADEmbedder(model)
     out = {}
     for s in settings:
-        recall, _ = evaluate_method(Method("rprnet", enc.encode), runs, s)
+        recall, _ = evaluate_method(Method("validation", embed), runs, s)
         out[s] = {"recall_at_1": recall.recall_at_1, "recall_at_1pct": recall.recall_one_percent}
     model.train()
     return out
@@ -356,7 +369,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_ste
         out.mkdir(parents=True, exist_ok=True)
     ts = training_set(cfg.data)
     torch.manual_seed(cfg.optim.seed)
-    model = RPRNet(cfg.network)
+    if cfg.model == "rprnet":
+        model = RPRNet(cfg.network)
+    else:
+        from model.baselines.pointnetvlad import PointNetVLAD
+
+        model = PointNetVLAD()
     optimizer = torch.optim.RAdam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.optim.lr_milestones), cfg.optim.lr_gamma)
     state = {"epoch": 0, "step": 0, "batch_size": cfg.optim.batch_size, "best": -1.0, "wall_s": 0.0}
@@ -401,8 +419,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_ste
             for batch in bar:
                 local = _share(batch, ddp)
                 clouds = np.stack([augment(c, aug_rng, cfg.augment) for c in _load_clouds([ts.paths[i] for i in local])])
-                geometry = GeometryBatch.stack([model_geometry(model, c) for c in clouds])
-                desc = net(torch.from_numpy(clouds), geometry)
+                if isinstance(model, RPRNet):
+                    geometry = GeometryBatch.stack([model_geometry(model, c) for c in clouds])
+                    desc = net(torch.from_numpy(clouds), geometry)
+                else:
+                    desc = net(torch.from_numpy(clouds).float())
                 pos, neg = batch_masks(ts, local)
                 loss, stats = batch_hard_triplet_loss(desc, pos, neg, cfg.optim.margin)
                 optimizer.zero_grad(set_to_none=True)
@@ -418,6 +439,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_ste
                 bar.set_postfix(loss=f"{totals['loss'] / max(1, totals['triplets']):.3f}", active=f"{share:.0%}",
                                 bs=bs, cps=f"{totals['clouds'] / (time.perf_counter() - t_epoch):.1f}")
                 if max_steps and state["step"] >= max_steps:
+                    break
+                if cfg.optim.max_wall_minutes and time.perf_counter() - t_start > 60 * cfg.optim.max_wall_minutes:
                     break
             loss_sum, trip, active, clouds_n = ddp.sum([totals["loss"], totals["triplets"], totals["active"],
                                                         totals["clouds"]])
@@ -445,6 +468,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_ste
             save("last.pt")
             ddp.barrier()
             if max_steps and state["step"] >= max_steps:
+                break
+            if cfg.optim.max_wall_minutes and state["wall_s"] > 60 * cfg.optim.max_wall_minutes:
+                log.info("wall-clock budget of %.0f min reached after epoch %d", cfg.optim.max_wall_minutes,
+                         state["epoch"])
+                summary["budget_reached"] = True
                 break
     except KeyboardInterrupt:
         state["wall_s"] = time.perf_counter() - t_start
