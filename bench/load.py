@@ -32,19 +32,20 @@ sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "bench" / "results" / "load.json"
 
 
-def encoder_batch1_ms(reps: int) -> float:
-    """Median time of ``Encoder.encode`` on one cloud, in this process, after a warm-up."""
+def encoder_batch1_ms(bodies: list[bytes], reps: int) -> float:
+    """Median time of ``Encoder.encode`` on one of the query clouds, in this process.
+
+    The same clouds the requests carry: the encoder's cost depends on the cloud's geometry.
+    """
     from model.encoder import Encoder
-    from model.preprocess import normalize
 
     enc = Encoder.from_pretrained(weights=None)
-    rng = np.random.default_rng(0)
-    cloud = normalize(rng.normal(size=(4096, 3)) * [20, 20, 3])[None]
-    enc.encode(cloud)
+    clouds = [np.frombuffer(b, dtype="<f8").reshape(-1, 3).copy() for b in bodies]
+    enc.encode(clouds[0][None])
     times = []
-    for _ in range(reps):
+    for i in range(reps):
         t = time.perf_counter()
-        enc.encode(cloud)
+        enc.encode(clouds[i % len(clouds)][None])
         times.append((time.perf_counter() - t) * 1e3)
     return float(np.median(times))
 
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
 
     dataset, index_dir, query_run = prepare_demo(args.work)
     bodies = [f.read_bytes() for f in sorted((dataset / query_run / "pointcloud_20m").glob("*.bin"))]
-    enc_ms = encoder_batch1_ms(reps=30)
+    enc_ms = encoder_batch1_ms(bodies, reps=30)
     print(f"encoder batch-1: {enc_ms:.1f} ms (median of 30, in this process)", flush=True)
 
     port = _free_port()
