@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "bench" / "results" / "index.json"
 SIZES = {"10k": 10_000, "100k": 100_000, "1M": 1_000_000}
+EF_SWEEP = (64, 128, 256, 512)
 
 
 def bench_build(runs: int, batch_size: int, workers: int) -> dict:
@@ -98,6 +99,8 @@ def timed_single(index, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np
 
 
 def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict:
+    import faiss
+
     from index.kinds import make_index
 
     rng = np.random.default_rng(seed)
@@ -121,16 +124,25 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
     hnsw.add_with_ids(base, ids)
     build_s = time.perf_counter() - t
     timed_single(hnsw, queries[:50])  # warm-up
-    hnsw_ms, hnsw_top = timed_single(hnsw, queries)
+    inner = faiss.downcast_index(hnsw.index)
+    sweep = {}
+    for ef in EF_SWEEP:  # efSearch is a search-time knob: one graph, several operating points
+        inner.hnsw.efSearch = ef
+        ms, top = timed_single(hnsw, queries)
+        sweep[ef] = {"ms_p50": round(float(np.percentile(ms, 50)), 3), "ms_p99": round(float(np.percentile(ms, 99)), 3),
+                     "recall_at_1": round(float((top == exact[:, 0]).mean()), 4)}
+    default = sweep[params["efSearch"]]
+    enough = [ef for ef in EF_SWEEP if sweep[ef]["recall_at_1"] >= 0.99]
     return {
         "stored": n, "queries": n_queries, "flat_timed_queries": flat_timed,
         "query_offset_norm": round(float(np.linalg.norm(queries - base[picks], axis=1).mean()), 3),
         "flat_ms_p50": round(float(np.percentile(flat_ms, 50)), 3),
         "flat_ms_p99": round(float(np.percentile(flat_ms, 99)), 3),
-        "hnsw_ms_p50": round(float(np.percentile(hnsw_ms, 50)), 3),
-        "hnsw_ms_p99": round(float(np.percentile(hnsw_ms, 99)), 3),
-        "hnsw_recall_at_1": round(float((hnsw_top == exact[:, 0]).mean()), 4),
+        "hnsw_ms_p50": default["ms_p50"], "hnsw_ms_p99": default["ms_p99"],
+        "hnsw_recall_at_1": default["recall_at_1"],
         "hnsw_build_s": round(build_s, 1), "hnsw_params": params,
+        "hnsw_ef_search_sweep": {str(k): v for k, v in sweep.items()},
+        "hnsw_min_ef_search_for_recall_0_99": enough[0] if enough else None,
         "load_average_1m": round(os.getloadavg()[0], 2),  # other work on the machine inflates p99
     }
 
