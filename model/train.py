@@ -338,8 +338,14 @@ def _load_clouds(paths: list[Path]) -> np.ndarray:
     return np.stack([load_submap(p) for p in paths])
 
 
-def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, ...] = ("none", "so3")) -> dict:
-    """Average recall of the current weights on a dataset's test sets, per rotation setting."""
+def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, ...] | None = None) -> dict:
+    """Average recall of the current weights on a dataset's test sets, per rotation setting.
+
+    By default RPR-Net is validated unrotated only (its invariance makes SO(3) the same figure
+    at twice the cost), the baseline unrotated and under SO(3).
+    """
+    if settings is None:
+        settings = ("none",) if isinstance(model, RPRNet) else ("none", "so3")
     from model.baselines.pointnetvlad import PointNetVLADEmbedder
     from model.evaluate import Method, evaluate_method, load_eval_runs
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 
 EPILOG = """examples:
@@ -14,6 +15,10 @@ EPILOG = """examples:
   torchrun --nproc_per_node 2 -m model.train_cli --config model/configs/oxford-baseline.yaml
   rpr-train --export runs/cpu-town/best.pt model/weights/rprnet.pt   # ship weights only
 """
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def _parse_value(text: str):
@@ -56,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
             key, value = item.split("=", 1)
             overrides[key] = _parse_value(value)
         cfg = load_config(args.config, overrides)
+        # a scheduler's SIGTERM saves a checkpoint the same way Ctrl-C does
+        signal.signal(signal.SIGTERM, _interrupt)
         summary = train(cfg, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps)
     except RprError as exc:
         print(f"rpr-train: error: {exc}", file=sys.stderr)

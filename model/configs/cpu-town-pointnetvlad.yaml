@@ -16,4 +16,4 @@ optim:
   batch_size_max: 48
   val_every: 10
   seed: 0
-  max_wall_minutes: 40
+  max_wall_minutes: 30

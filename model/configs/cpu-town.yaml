@@ -21,6 +21,6 @@ optim:
   margin: 0.2
   batch_size: 16
   batch_size_max: 48          # the paper grows to 96; on 2 cores a 96-cloud step takes minutes
-  val_every: 4
+  val_every: 6
   seed: 0
   max_wall_minutes: 75
