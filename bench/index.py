@@ -120,7 +120,7 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
     del flat
 
     t = time.perf_counter()
-    hnsw, params = make_index("hnsw", 256)
+    hnsw, params = make_index("hnsw", 256, count=10_000)  # the default parameters (efSearch 64) at every size
     hnsw.add_with_ids(base, ids)
     build_s = time.perf_counter() - t
     timed_single(hnsw, queries[:50])  # warm-up

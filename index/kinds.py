@@ -23,6 +23,17 @@ KINDS = ("flat", "hnsw", "ivf")
 AUTO_FLAT_LIMIT = 200_000
 
 HNSW_PARAMS = {"M": 32, "efConstruction": 80, "efSearch": 64}
+# Measured on random 256-d unit vectors (bench/index.py): efSearch 64 gives recall@1 0.999 at
+# 100k but 0.72 at 1M, where 512 is needed for 0.997; larger maps start from the larger value.
+LARGE_MAP_EF_SEARCH = 512
+
+
+def hnsw_params(count: int) -> dict:
+    """HNSW parameters for a map of ``count`` submaps (efSearch grows past AUTO_FLAT_LIMIT)."""
+    params = dict(HNSW_PARAMS)
+    if count > AUTO_FLAT_LIMIT:
+        params["efSearch"] = LARGE_MAP_EF_SEARCH
+    return params
 IVF_NPROBE = 16
 
 
@@ -43,22 +54,26 @@ def ivf_nlist(count: int) -> int:
     return max(1, min(int(4 * math.sqrt(max(count, 1))), count // 39))
 
 
-def make_index(kind: str, dim: int, train: np.ndarray | None = None) -> tuple[faiss.Index, dict]:
+def make_index(kind: str, dim: int, train: np.ndarray | None = None,
+               count: int | None = None) -> tuple[faiss.Index, dict]:
     """A new, empty (but trained) index of ``kind`` for ``dim``-d unit vectors, and its parameters.
 
     Args:
         kind: one of KINDS.
         dim: descriptor dimension.
         train: descriptors to train IVF's coarse quantizer on (ignored by the other kinds).
+        count: expected map size, for size-dependent parameters (default: ``len(train)``, else small).
     """
+    if count is None:
+        count = len(train) if train is not None else 0
     if kind == "flat":
         inner = faiss.IndexFlatIP(dim)
         params: dict = {}
     elif kind == "hnsw":
-        inner = faiss.IndexHNSWFlat(dim, HNSW_PARAMS["M"], faiss.METRIC_INNER_PRODUCT)
-        inner.hnsw.efConstruction = HNSW_PARAMS["efConstruction"]
-        inner.hnsw.efSearch = HNSW_PARAMS["efSearch"]
-        params = dict(HNSW_PARAMS)
+        params = hnsw_params(count)
+        inner = faiss.IndexHNSWFlat(dim, params["M"], faiss.METRIC_INNER_PRODUCT)
+        inner.hnsw.efConstruction = params["efConstruction"]
+        inner.hnsw.efSearch = params["efSearch"]
     elif kind == "ivf":
         if train is None or len(train) == 0:
             raise ConfigError("an ivf index needs descriptors to train on, found none")

@@ -48,7 +48,7 @@ class MapIndex:
     @classmethod
     def open(cls, index_dir: str | Path, *, expected_spec: DescriptorSpec | None = DESCRIPTOR_SPEC,
              expected_weights_digest: str | None = None, verify: bool = True,
-             mmap: bool = True) -> MapIndex:
+             mmap: bool = True, ef_search: int | None = None) -> MapIndex:
         """Open an index directory for searching.
 
         Args:
@@ -57,6 +57,7 @@ class MapIndex:
             expected_weights_digest: the encoder's weights digest (None skips the check).
             verify: check every file's sha256 against the manifest (reads every byte once).
             mmap: memory-map the FAISS file where FAISS supports it (read-only use only).
+            ef_search: override the HNSW efSearch stored in the manifest (recall against latency).
 
         Raises:
             IndexMismatchError: the manifest disagrees with the expected spec or weights.
@@ -83,7 +84,10 @@ class MapIndex:
         if n_meta != manifest["count"]:
             meta.close()
             raise IndexCorruptError(f"{index_dir}: metadata holds {n_meta} submaps, the manifest says {manifest['count']}")
-        kinds.apply_search_params(index, manifest["kind"], manifest["params"])
+        params = dict(manifest["params"])
+        if ef_search is not None:
+            params["efSearch"] = int(ef_search)
+        kinds.apply_search_params(index, manifest["kind"], params)
         log.info("opened index %s: %d submaps, kind %s, id %s", index_dir, index.ntotal, manifest["kind"], manifest["index_id"])
         return cls(index_dir, manifest, index, meta)
 

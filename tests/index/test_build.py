@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import pytest
 
@@ -70,9 +71,12 @@ def test_approximate_kinds_agree_with_exact_search(kind):
 
 
 def test_auto_kind_switches_to_hnsw_for_large_maps():
+    from index.kinds import hnsw_params
+
     assert choose_kind("auto", 1000)[0] == "flat"
     kind, reason = choose_kind("auto", 500_000)
     assert kind == "hnsw" and "500000" in reason
+    assert hnsw_params(100_000)["efSearch"] == 64 and hnsw_params(500_000)["efSearch"] == 512
 
 
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])
@@ -83,6 +87,9 @@ def test_build_with_approximate_kind_reopens_with_params(tmp_path, small_map, en
     assert idx.kind == kind and len(idx) == 16
     if kind == "hnsw":
         assert idx.manifest["params"] == {"M": 32, "efConstruction": 80, "efSearch": 64}
+        assert faiss.downcast_index(idx.faiss_index.index).hnsw.efSearch == 64
+        tuned = MapIndex.open(tmp_path / "idx", ef_search=200)
+        assert faiss.downcast_index(tuned.faiss_index.index).hnsw.efSearch == 200
     _, ids = idx.search(encoder.encode(list(clouds.values())), 1)
     assert sorted(ids[:, 0].tolist()) == list(range(16))
 
