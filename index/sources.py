@@ -155,63 +155,30 @@ def _read_poses_csv(map_dir: Path, fmt: str | None) -> list[MapItem]:
 
 
 def _read_kitti(map_dir: Path) -> list[MapItem]:
-    # A minimal reader of the KITTI odometry layout (model/data has no KITTI reader yet).
+    from model.data.kitti import KittiSequence
+
     if (map_dir / "velodyne").is_dir():
         sequences = [map_dir]
     else:
         sequences = sorted(d for d in (map_dir / "sequences").iterdir() if (d / "velodyne").is_dir())
     items = []
-    for seq in sequences:
-        poses_file = next((p for p in (seq / "poses.txt", seq.parent.parent / "poses" / f"{seq.name}.txt")
-                           if p.is_file()), None)
-        if poses_file is None:
+    for seq_dir in sequences:
+        try:
+            seq = KittiSequence(seq_dir)
+        except DatasetError:
             if len(sequences) == 1:
-                raise DatasetError(f"{seq}: expected poses in {seq / 'poses.txt'} or ../../poses/{seq.name}.txt, found neither")
-            continue
-        poses = _kitti_matrices(poses_file)
-        tr = _kitti_calib_tr(seq / "calib.txt")
-        times_file = seq / "times.txt"
-        times = np.loadtxt(times_file, ndmin=1) if times_file.is_file() else None
-        tr_inv = np.linalg.inv(tr)
-        for scan in sorted((seq / "velodyne").glob("*.bin")):
-            frame = int(scan.stem)
-            if frame >= len(poses):
-                raise DatasetError(f"{scan}: frame {frame} but {poses_file} holds {len(poses)} poses")
-            world = tr_inv @ poses[frame] @ tr  # camera-0 world frame -> Velodyne frame of frame 0
-            qw, qx, qy, qz = quaternion_from_matrix(world[:3, :3])
-            ts = int(round(times[frame] * 1e6)) if times is not None and frame < len(times) else frame
+                raise
+            continue  # a root may hold sequences without ground truth (11-21): skip those
+        for k, scan in enumerate(seq.scans):
+            pose = seq.velo_pose(k)  # z-up frame of the sequence's first scan
+            qw, qx, qy, qz = quaternion_from_matrix(pose[:3, :3])
             items.append(MapItem(
-                key=_rel(scan, map_dir), path=scan, fmt="kitti", run=seq.name, timestamp=ts,
-                x=float(world[0, 3]), y=float(world[1, 3]), z=float(world[2, 3]),
-                qw=qw, qx=qx, qy=qy, qz=qz, yaw=math.atan2(world[1, 0], world[0, 0]),
+                key=_rel(scan, map_dir), path=scan, fmt="kitti", run=seq.name,
+                timestamp=int(round(seq.times[k] * 1e6)),
+                x=float(pose[0, 3]), y=float(pose[1, 3]), z=float(pose[2, 3]),
+                qw=qw, qx=qx, qy=qy, qz=qz, yaw=math.atan2(pose[1, 0], pose[0, 0]),
             ))
     return items
-
-
-def _kitti_matrices(path: Path) -> np.ndarray:
-    try:
-        values = np.loadtxt(path, ndmin=2)
-    except ValueError as e:
-        raise DatasetError(f"{path}: expected 12 numbers a line, could not parse ({e})") from None
-    if values.shape[1] != 12:
-        raise DatasetError(f"{path}: expected 12 numbers a line, found {values.shape[1]}")
-    mats = np.tile(np.eye(4), (len(values), 1, 1))
-    mats[:, :3, :] = values.reshape(-1, 3, 4)
-    return mats
-
-
-def _kitti_calib_tr(path: Path) -> np.ndarray:
-    tr = np.eye(4)
-    if not path.is_file():
-        return tr  # without calib.txt poses are taken to be the Velodyne's own
-    for line in path.read_text().splitlines():
-        if line.startswith("Tr:"):
-            values = [float(v) for v in line.split()[1:]]
-            if len(values) != 12:
-                raise DatasetError(f"{path}: Tr expected 12 numbers, found {len(values)}")
-            tr[:3, :] = np.array(values).reshape(3, 4)
-            return tr
-    raise DatasetError(f"{path}: expected a 'Tr:' line (Velodyne to camera), found none")
 
 
 def _csv_rows(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict]]:
