@@ -90,7 +90,11 @@ def run(args: argparse.Namespace) -> dict:
 
     def weights_for(m: str) -> str | None:
         if m == "pointnetvlad":
-            return args.baseline_weights or (args.weights if "rprnet" not in models else None)
+            from model.weights import DEFAULT_BASELINE_WEIGHTS
+
+            given = args.baseline_weights or (args.weights if "rprnet" not in models else None)
+            # the packaged baseline (trained on the simulated town) unless told otherwise
+            return given or (str(DEFAULT_BASELINE_WEIGHTS) if DEFAULT_BASELINE_WEIGHTS.is_file() else None)
         return args.weights if m == "rprnet" else None
 
     methods = [build_method(m, weights_for(m), args.tag) for m in models]
@@ -131,7 +135,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None,
                    help="RPR-Net checkpoint (default: packaged weights, else seeded init); "
                         "PointNetVLAD's when it is the only learned model")
-    p.add_argument("--baseline-weights", default=None, help="PointNetVLAD checkpoint")
+    p.add_argument("--baseline-weights", default=None, help="PointNetVLAD checkpoint (default: the packaged one trained on the simulated town)")
     p.add_argument("--rotation", action="append", default=None,
                    help="none, yaw:DEG, so3 or sweep; repeat or comma-separate "
                         "(default none,yaw:180,so3)")
