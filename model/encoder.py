@@ -6,10 +6,8 @@ Checkpoints are plain dicts of tensors and primitives (``{"format", "config", "s
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -66,21 +64,6 @@ def load_checkpoint(path: str | Path) -> dict:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"{path}: expected a checkpoint of format {CHECKPOINT_FORMAT!r}, found {found!r}")
     return payload
-
-
-class _Done:
-    """A finished future, so one code path serves a single chunk without a thread hop."""
-
-    def __init__(self, value):
-        self.value = value
-
-    def result(self):
-        return self.value
-
-
-@functools.cache
-def _geometry_pool() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="rpr-geometry")
 
 
 class Encoder:
@@ -158,17 +141,13 @@ class Encoder:
             clouds = np.stack(clouds) if clouds else np.zeros((0, self.n_points, 3))
         clouds = self._check(clouds)
         out = np.zeros((len(clouds), self.spec.dim), dtype=np.float32)
-        starts = range(0, len(clouds), self.chunk)
-        if len(starts) == 1:
-            geometries = [_Done(self.model.geometry(clouds))]
-        else:
-            # sampling and neighbour search (numba, scipy: they release the GIL) of later chunks
-            # run in a helper thread while the network works on earlier ones
-            geometries = [_geometry_pool().submit(self.model.geometry, clouds[s:s + self.chunk]) for s in starts]
+        # sequential on purpose: computing the next chunk's neighbourhoods in a helper thread
+        # while the network runs was measured 25% slower per cloud (both fight for 2 cores)
         with torch.inference_mode():
-            for start, geometry in zip(starts, geometries, strict=True):
+            for start in range(0, len(clouds), self.chunk):
                 part = clouds[start:start + self.chunk]
-                out[start:start + len(part)] = self.model(torch.from_numpy(part), geometry.result()).numpy()
+                geometry = self.model.geometry(part)
+                out[start:start + len(part)] = self.model(torch.from_numpy(part), geometry).numpy()
         return out
 
     def encode_one(self, cloud: np.ndarray) -> np.ndarray:
