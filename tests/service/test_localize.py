@@ -29,8 +29,9 @@ def test_rotated_query_of_a_mapped_place_is_found_first(client, place, angle):
     assert body["matches"][0]["rank"] == 1 and len(body["matches"]) == 3
     assert body["matches"][0]["score"] > body["matches"][1]["score"]
     assert body["matches"][0]["score"] > 0.99  # rotation-invariant: nearly the stored descriptor
+    # a score may round a hair above 1 for a perfect match: the distance clamps at 0
     assert body["matches"][0]["distance"] == pytest.approx(
-        np.sqrt(2 - 2 * body["matches"][0]["score"]), abs=1e-5)
+        np.sqrt(max(2 - 2 * body["matches"][0]["score"], 0.0)), abs=1e-5)
     assert body["points"] == 4096
     assert set(body["timings_ms"]) == {"parse", "preprocess", "queue", "encode", "search", "total"}
     assert body["weights_digest"] == client.get("/ready").json()["weights_digest"]
