@@ -44,7 +44,8 @@ def build_method(name: str, weights: str | None, tag: str | None = None):
     if name == "rprnet":
         from model.encoder import Encoder
 
-        enc = Encoder.from_pretrained(weights=weights)
+        # "seeded" names the untrained network, the reference a trained one must beat
+        enc = Encoder.from_config(seed=0) if weights == "seeded" else Encoder.from_pretrained(weights=weights)
         return Method(key, enc.encode, info={"weights": getattr(enc, "source", weights),
                                              "weights_digest": enc.weights_digest})
     if name == "pointnetvlad":
@@ -133,7 +134,7 @@ def parser() -> argparse.ArgumentParser:
                    help="rprnet, pointnetvlad, scancontext; repeat or comma-separate "
                         "(default rprnet)")
     p.add_argument("--weights", default=None,
-                   help="RPR-Net checkpoint (default: packaged weights, else seeded init); "
+                   help="RPR-Net checkpoint, or 'seeded' for the untrained network (default: packaged weights, else seeded init); "
                         "PointNetVLAD's when it is the only learned model")
     p.add_argument("--baseline-weights", default=None, help="PointNetVLAD checkpoint (default: the packaged one trained on the simulated town)")
     p.add_argument("--rotation", action="append", default=None,
