@@ -18,6 +18,7 @@ blocks instead: block j takes x_{j-1}, block 5 takes x4 alone.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -205,16 +206,13 @@ class _Clock:
     """Accumulates wall time per stage into a dict, or does nothing."""
 
     def __init__(self, sink: dict | None):
-        import time
-
-        self._time = time.perf_counter
         self.sink = sink
-        self.last = self._time()
+        self.last = time.perf_counter()
 
     def __call__(self, stage: str) -> None:
         if self.sink is None:
             return
-        now = self._time()
+        now = time.perf_counter()
         self.sink[stage] = self.sink.get(stage, 0.0) + now - self.last
         self.last = now
 

@@ -25,7 +25,7 @@ import torch.distributed as dist
 
 from model.encoder import Encoder, load_checkpoint, save_checkpoint, state_digest
 from model.errors import ConfigError, DatasetError
-from model.network import GeometryBatch, NetworkConfig, RPRNet
+from model.network import NetworkConfig, RPRNet
 
 log = logging.getLogger(__name__)
 
@@ -426,8 +426,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_ste
                 local = _share(batch, ddp)
                 clouds = np.stack([augment(c, aug_rng, cfg.augment) for c in _load_clouds([ts.paths[i] for i in local])])
                 if isinstance(model, RPRNet):
-                    geometry = GeometryBatch.stack([model_geometry(model, c) for c in clouds])
-                    desc = net(torch.from_numpy(clouds), geometry)
+                    desc = net(torch.from_numpy(clouds), model.geometry(clouds))
                 else:
                     desc = net(torch.from_numpy(clouds).float())
                 pos, neg = batch_masks(ts, local)
@@ -498,12 +497,6 @@ def _share(batch: list[int], ddp: _Distributed) -> list[int]:
     return [x for p in pairs[ddp.rank::ddp.world] for x in p]
 
 
-def model_geometry(model: RPRNet, cloud: np.ndarray):
-    from model.geometry import neighbourhoods
-
-    return neighbourhoods(cloud, model.config.n_seeds, model.config.k)
-
-
 def export_weights(checkpoint: str | Path, target: str | Path) -> str:
     """Strip a training checkpoint to weights + config + meta (what the package ships)."""
     ckpt = load_checkpoint(checkpoint)
@@ -511,9 +504,3 @@ def export_weights(checkpoint: str | Path, target: str | Path) -> str:
     model.load_state_dict(ckpt["state_dict"])
     save_checkpoint(target, model, meta=ckpt.get("meta", {}))
     return state_digest(model.state_dict())
-
-
-def lr_at(epoch: int, cfg: OptimConfig) -> float:
-    """The scheduled learning rate at the start of an epoch (for docs and tests)."""
-    return cfg.lr * cfg.lr_gamma ** sum(epoch >= m for m in cfg.lr_milestones)
-
