@@ -1,11 +1,12 @@
 """Map-index benchmark: end-to-end build throughput, and search latency and recall by size.
 
     .venv/bin/python bench/index.py                 # build on the small simulated map, 10k and 100k
-    .venv/bin/python bench/index.py --million       # also 1M stored descriptors (HNSW build ~10 min)
+    .venv/bin/python bench/index.py --million       # also 1M stored descriptors (HNSW build 10-16 min)
     .venv/bin/python bench/index.py --skip-build    # search part only
 
 Search uses random unit vectors as stored descriptors and queries a small step from stored
 ones (offset norm ~0.2, as a re-visit is; see docs/measured.md), one query at a time.
+Flat, HNSW and IVF are measured on the same vectors and queries in one run.
 Writes bench/results/index.json (sizes already there are kept unless measured again).
 """
 
@@ -27,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "bench" / "results" / "index.json"
 SIZES = {"10k": 10_000, "100k": 100_000, "1M": 1_000_000}
-EF_SWEEP = (64, 128, 256, 512)
+EF_SWEEP = (64, 128, 256, 384, 512)
+NPROBE_SWEEP = (4, 8, 16, 32)
 
 
 def bench_build(runs: int, batch_size: int, workers: int) -> dict:
@@ -133,6 +135,23 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
                      "recall_at_1": round(float((top == exact[:, 0]).mean()), 4)}
     default = sweep[params["efSearch"]]
     enough = [ef for ef in EF_SWEEP if sweep[ef]["recall_at_1"] >= 0.99]
+    del hnsw, inner
+
+    t = time.perf_counter()
+    ivf, ivf_params = make_index("ivf", 256, train=base)  # the builder's own call: trains on a sample
+    ivf.add_with_ids(base, ids)
+    ivf_build_s = time.perf_counter() - t
+    timed_single(ivf, queries[:50])  # warm-up
+    ivf_inner = faiss.downcast_index(ivf.index)
+    probes = {}
+    for nprobe in NPROBE_SWEEP:
+        ivf_inner.nprobe = nprobe
+        ms, top = timed_single(ivf, queries)
+        probes[nprobe] = {"ms_p50": round(float(np.percentile(ms, 50)), 3),
+                          "ms_p99": round(float(np.percentile(ms, 99)), 3),
+                          "recall_at_1": round(float((top == exact[:, 0]).mean()), 4)}
+    ivf_default = probes[ivf_params["nprobe"]] if ivf_params["nprobe"] in probes else probes[16]
+    del ivf, ivf_inner
     return {
         "stored": n, "queries": n_queries, "flat_timed_queries": flat_timed,
         "query_offset_norm": round(float(np.linalg.norm(queries - base[picks], axis=1).mean()), 3),
@@ -143,8 +162,25 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
         "hnsw_build_s": round(build_s, 1), "hnsw_params": params,
         "hnsw_ef_search_sweep": {str(k): v for k, v in sweep.items()},
         "hnsw_min_ef_search_for_recall_0_99": enough[0] if enough else None,
+        "ivf_ms_p50": ivf_default["ms_p50"], "ivf_ms_p99": ivf_default["ms_p99"],
+        "ivf_recall_at_1": ivf_default["recall_at_1"], "ivf_build_s": round(ivf_build_s, 1),
+        "ivf_params": ivf_params, "ivf_nprobe_sweep": {str(k): v for k, v in probes.items()},
         "load_average_1m": round(os.getloadavg()[0], 2),  # other work on the machine inflates p99
     }
+
+
+def target_rows(r: dict) -> list[str]:
+    """The issue's 1M target (p99 < 5 ms, recall@1 >= 0.99) per kind and operating point."""
+    rows = []
+    for ef, v in r.get("hnsw_ef_search_sweep", {}).items():
+        ok = v["ms_p99"] < 5 and v["recall_at_1"] >= 0.99
+        rows.append(f"  hnsw efSearch {ef:>4}: p50 {v['ms_p50']:7.3f}  p99 {v['ms_p99']:7.3f}  "
+                    f"recall@1 {v['recall_at_1']:.4f}  {'meets' if ok else 'misses'}")
+    for nprobe, v in r.get("ivf_nprobe_sweep", {}).items():
+        ok = v["ms_p99"] < 5 and v["recall_at_1"] >= 0.99
+        rows.append(f"  ivf  nprobe   {nprobe:>4}: p50 {v['ms_p50']:7.3f}  p99 {v['ms_p99']:7.3f}  "
+                    f"recall@1 {v['recall_at_1']:.4f}  {'meets' if ok else 'misses'}")
+    return rows
 
 
 def main() -> None:
@@ -183,10 +219,16 @@ def main() -> None:
         b = results["build"]
         print(f"build: {b['submaps']} submaps at {b['build_submaps_per_s']} submaps/s end to end; encoder alone "
               f"{b['encoder_alone_submaps_per_s']}/s (ratio {b['build_vs_encoder']}, target >= 0.8)")
-    print(f"{'size':>6} {'flat p50':>9} {'flat p99':>9} {'hnsw p50':>9} {'hnsw p99':>9} {'recall@1':>9} {'build s':>8}")
+    print(f"{'size':>6} {'flat p50':>9} {'flat p99':>9} | {'hnsw p50':>9} {'hnsw p99':>9} {'recall@1':>9} "
+          f"{'build s':>8} | {'ivf p50':>8} {'ivf p99':>8} {'recall@1':>9} {'build s':>8}")
     for name, r in results["sizes"].items():
-        print(f"{name:>6} {r['flat_ms_p50']:9.3f} {r['flat_ms_p99']:9.3f} {r['hnsw_ms_p50']:9.3f} "
-              f"{r['hnsw_ms_p99']:9.3f} {r['hnsw_recall_at_1']:9.4f} {r['hnsw_build_s']:8.1f}")
+        ivf = [r.get(k, float("nan")) for k in ("ivf_ms_p50", "ivf_ms_p99", "ivf_recall_at_1", "ivf_build_s")]
+        print(f"{name:>6} {r['flat_ms_p50']:9.3f} {r['flat_ms_p99']:9.3f} | {r['hnsw_ms_p50']:9.3f} "
+              f"{r['hnsw_ms_p99']:9.3f} {r['hnsw_recall_at_1']:9.4f} {r['hnsw_build_s']:8.1f} | "
+              f"{ivf[0]:8.3f} {ivf[1]:8.3f} {ivf[2]:9.4f} {ivf[3]:8.1f}")
+    for name, r in results["sizes"].items():
+        print(f"{name} operating points (target at 1M: p99 < 5 ms and recall@1 >= 0.99):")
+        print("\n".join(target_rows(r)))
     print(f"wrote {RESULTS}")
 
 

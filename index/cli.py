@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("map_dir", type=Path, metavar="MAP_DIR")
     b.add_argument("--out", type=Path, required=True, metavar="INDEX_DIR", help="index directory (replaced atomically)")
     b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf"), default="auto",
-                   help="auto (default): flat up to 200k submaps, HNSW beyond")
+                   help="auto (default): flat (exact) up to 200k submaps, IVF beyond")
     encoding_args(b)
 
     a = sub.add_parser("add", help="append the scans of another map folder")

@@ -22,6 +22,13 @@ KINDS = ("flat", "hnsw", "ivf")
 # (docs/measured.md); up to 200k it stays within a ~16 ms budget.
 AUTO_FLAT_LIMIT = 200_000
 
+# Above AUTO_FLAT_LIMIT the automatic kind is IVF, not HNSW. Measured at 1M random 256-d unit
+# vectors with re-visit queries (bench/index.py): IVF (4000 cells, nprobe 16) answers in
+# p99 < 1 ms with recall@1 1.000 and builds in ~30 s; HNSW (M 32) needs efSearch 512 for
+# recall 0.997, at p99 ~10 ms, after a ~16 min build. A graph over descriptors without a
+# low-dimensional structure is hard to navigate; an inverted file only has to find the cell.
+AUTO_LARGE_KIND = "ivf"
+
 HNSW_PARAMS = {"M": 32, "efConstruction": 80, "efSearch": 64}
 # Measured on random 256-d unit vectors (bench/index.py): efSearch 64 gives recall@1 0.999 at
 # 100k but 0.72 at 1M, where 512 is needed for 0.997; larger maps start from the larger value.
@@ -34,7 +41,11 @@ def hnsw_params(count: int) -> dict:
     if count > AUTO_FLAT_LIMIT:
         params["efSearch"] = LARGE_MAP_EF_SEARCH
     return params
+
 IVF_NPROBE = 16
+# k-means sees at most this many descriptors per cell: beyond ~64 the centroids barely move
+# (FAISS itself caps at 256), and training on all of a 1M map would take minutes, not seconds.
+IVF_TRAIN_PER_CELL = 64
 
 
 def choose_kind(kind: str, count: int) -> tuple[str, str]:
@@ -42,8 +53,9 @@ def choose_kind(kind: str, count: int) -> tuple[str, str]:
     if kind == "auto":
         if count <= AUTO_FLAT_LIMIT:
             return "flat", f"auto: {count} submaps <= {AUTO_FLAT_LIMIT}, exact search stays fast"
-        return "hnsw", (f"auto: {count} submaps > {AUTO_FLAT_LIMIT}, exact search would cost "
-                        f"~{count / 1e4:.0f} ms a query; HNSW answers in ~1 ms")
+        return AUTO_LARGE_KIND, (
+            f"auto: {count} submaps > {AUTO_FLAT_LIMIT}, exact search would cost ~{count / 1e4:.0f} ms "
+            f"a query; an inverted file (nprobe {IVF_NPROBE}) answers in ~1 ms with recall@1 ~1.0")
     if kind not in KINDS:
         raise ConfigError(f"unknown index kind {kind!r}; expected auto or one of {', '.join(KINDS)}")
     return kind, f"requested: {kind}"
@@ -52,6 +64,15 @@ def choose_kind(kind: str, count: int) -> tuple[str, str]:
 def ivf_nlist(count: int) -> int:
     """Number of IVF cells: ~4 sqrt(n), with at least 39 training points per cell (FAISS' advice)."""
     return max(1, min(int(4 * math.sqrt(max(count, 1))), count // 39))
+
+
+def training_sample(train: np.ndarray, nlist: int, seed: int = 0) -> np.ndarray:
+    """At most ``IVF_TRAIN_PER_CELL * nlist`` rows of ``train``, drawn reproducibly, as float32."""
+    cap = IVF_TRAIN_PER_CELL * nlist
+    if len(train) > cap:
+        rows = np.sort(np.random.default_rng(seed).choice(len(train), cap, replace=False))
+        train = train[rows]
+    return np.ascontiguousarray(train, dtype=np.float32)
 
 
 def make_index(kind: str, dim: int, train: np.ndarray | None = None,
@@ -80,7 +101,7 @@ def make_index(kind: str, dim: int, train: np.ndarray | None = None,
         nlist = ivf_nlist(len(train))
         quantizer = faiss.IndexFlatIP(dim)
         inner = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
-        inner.train(np.ascontiguousarray(train, dtype=np.float32))
+        inner.train(training_sample(train, nlist))
         inner.nprobe = min(IVF_NPROBE, nlist)
         params = {"nlist": nlist, "nprobe": inner.nprobe}
     else:

@@ -70,13 +70,27 @@ def test_approximate_kinds_agree_with_exact_search(kind):
     assert recall >= 0.99, (kind, params, recall)
 
 
-def test_auto_kind_switches_to_hnsw_for_large_maps():
+def test_auto_kind_switches_to_ivf_for_large_maps():
     from index.kinds import hnsw_params
 
     assert choose_kind("auto", 1000)[0] == "flat"
+    assert choose_kind("auto", 200_000)[0] == "flat"
     kind, reason = choose_kind("auto", 500_000)
-    assert kind == "hnsw" and "500000" in reason
+    assert kind == "ivf" and "500000" in reason
+    assert choose_kind("hnsw", 500_000) == ("hnsw", "requested: hnsw")
     assert hnsw_params(100_000)["efSearch"] == 64 and hnsw_params(500_000)["efSearch"] == 512
+
+
+def test_ivf_trains_on_a_bounded_reproducible_sample():
+    from index.kinds import IVF_TRAIN_PER_CELL, training_sample
+
+    data = np.random.default_rng(3).standard_normal((5000, 8)).astype(np.float64)
+    small = training_sample(data, nlist=100)
+    assert small.dtype == np.float32 and len(small) == 5000  # under the cap: everything
+    capped = training_sample(data, nlist=10)
+    assert len(capped) == 10 * IVF_TRAIN_PER_CELL
+    assert np.array_equal(capped, training_sample(data, nlist=10))  # same sample every time
+    assert {tuple(r) for r in capped.tolist()} <= {tuple(r) for r in data.astype(np.float32).tolist()}
 
 
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])
