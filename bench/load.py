@@ -8,6 +8,11 @@ free and the figures measure the service and the encoder, not the raw-scan prepr
 
     .venv/bin/python bench/load.py                 # table + bench/results/load.json
     .venv/bin/python bench/load.py --requests 300  # quicker
+    .venv/bin/python bench/load.py --configs default   # only the service's default settings
+
+Two server configurations are compared in one run: ``default`` (one single-threaded encoder
+worker per core) and ``one-worker`` (one encoder worker using every core, the lowest latency
+for a lone request). The top-level figures of load.json are the default configuration's.
 
 Targets (issue 5): c1_p50_ms <= 1.5 x the encoder's own batch-1 time + 10 ms;
 c16_rps >= 1.5 x c1_rps; no errors and no 5xx other than deliberate 503s.
@@ -30,6 +35,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "bench" / "results" / "load.json"
+CONFIGS = {
+    "default": {},
+    "one-worker": {"RPR_ENCODE_WORKERS": "1", "RPR_TORCH_THREADS": str(os.cpu_count() or 1)},
+}
 
 
 def encoder_batch1_ms(bodies: list[bytes], reps: int) -> float:
@@ -103,46 +112,70 @@ async def run_level(url: str, bodies: list[bytes], concurrency: int, n: int) -> 
     }
 
 
+def serve_and_load(index_dir: Path, bodies: list[bytes], args, settings: dict[str, str]) -> dict:
+    """Start a server with ``settings`` (RPR_* variables), run every concurrency level, stop it."""
+    from service.demo import _free_port, start_server, wait_ready
+
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = start_server(index_dir, port, args.work / "bench_server.log", settings)
+    levels = {}
+    try:
+        wait_ready(url, proc)
+        for c in (int(x) for x in args.levels.split(",")):
+            asyncio.run(run_level(url, bodies, c, min(4 * c, 32)))  # warm the connections
+            levels[c] = asyncio.run(run_level(url, bodies, c, args.requests))
+            lv = levels[c]
+            print(f"c={c}: {lv['rps']:.1f} req/s, p50 {lv['p50_ms']:.1f} ms, p99 {lv['p99_ms']:.1f} ms, "
+                  f"mean batch {lv['mean_batch'] or 0:.2f} ({lv['server_encode_ms'] or 0:.0f} ms per call), "
+                  f"errors {lv['errors']}, 503 {lv['rejected_503']}", flush=True)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    return levels
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--requests", type=int, default=1000, help="requests per concurrency level")
     p.add_argument("--levels", default="1,4,16")
     p.add_argument("--work", type=Path, default=ROOT / "demo", help="the demo's work folder")
     p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--configs", default=",".join(CONFIGS),
+                   help=f"server configurations to compare, first one reported at the top ({', '.join(CONFIGS)})")
     args = p.parse_args(argv)
     import logging
 
     logging.basicConfig(level=logging.WARNING)
-    from service.demo import _free_port, prepare_demo, start_server, wait_ready
+    from service.demo import prepare_demo
 
     dataset, index_dir, query_run = prepare_demo(args.work)
     bodies = [f.read_bytes() for f in sorted((dataset / query_run / "pointcloud_20m").glob("*.bin"))]
     enc_ms = encoder_batch1_ms(bodies, reps=30)
     print(f"encoder batch-1: {enc_ms:.1f} ms (median of 30, in this process)", flush=True)
 
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    proc = start_server(index_dir, port, args.work / "bench_server.log")
-    try:
-        wait_ready(url, proc)
-        levels = {}
-        for c in (int(x) for x in args.levels.split(",")):
-            asyncio.run(run_level(url, bodies, c, min(4 * c, 32)))  # warm the connections
-            levels[c] = asyncio.run(run_level(url, bodies, c, args.requests))
-            lv = levels[c]
-            print(f"c={c}: {lv['rps']:.1f} req/s, p50 {lv['p50_ms']:.1f} ms, p99 {lv['p99_ms']:.1f} ms, "
-                  f"mean batch {lv['mean_batch'] or 0:.2f} ({lv['server_encode_ms'] or 0:.0f} ms per call), errors {lv['errors']}, 503 {lv['rejected_503']}",
-                  flush=True)
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+    runs = {}
+    for name in args.configs.split(","):
+        if name not in CONFIGS:
+            p.error(f"unknown configuration {name!r}; expected some of {', '.join(CONFIGS)}")
+        print(f"-- configuration {name}: {CONFIGS[name] or 'service defaults'}", flush=True)
+        runs[name] = serve_and_load(index_dir, bodies, args, CONFIGS[name])
 
-    print(f"\n{'concurrency':>11} {'requests':>8} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8} "
+    print(f"\n{'config':>10} {'concurrency':>11} {'requests':>8} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'batch':>6} {'errors':>6} {'503':>5}")
-    for c, lv in levels.items():
-        print(f"{c:>11} {lv['requests']:>8} {lv['rps']:>7.1f} {lv['p50_ms']:>8.1f} {lv['p99_ms']:>8.1f} "
-              f"{lv['mean_batch'] or 0:>6.2f} {lv['errors']:>6} {lv['rejected_503']:>5}")
-    result: dict = {"encoder_batch1_ms": enc_ms, "requests_per_level": args.requests,
+    for name, levels in runs.items():
+        for c, lv in levels.items():
+            print(f"{name:>10} {c:>11} {lv['requests']:>8} {lv['rps']:>7.1f} {lv['p50_ms']:>8.1f} "
+                  f"{lv['p99_ms']:>8.1f} {lv['mean_batch'] or 0:>6.2f} {lv['errors']:>6} {lv['rejected_503']:>5}")
+    first = next(iter(runs))
+    levels = runs[first]
+    result: dict = {"encoder_batch1_ms": enc_ms, "requests_per_level": args.requests, "config": first,
+                    "configs": {name: {"settings": CONFIGS[name],
+                                       **{f"c{c}_{k}": lv[k] for c, lv in lv_.items()
+                                          for k in ("rps", "p50_ms", "p99_ms", "mean_batch", "errors")},
+                                       "c16_vs_c1_rps": (lv_[16]["rps"] / lv_[1]["rps"]
+                                                         if 1 in lv_ and 16 in lv_ else None)}
+                                for name, lv_ in runs.items()},
                     "query": "held-out run's benchmark-form submaps, oxford format",
                     "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                 "loadavg_at_end": os.getloadavg()}}
@@ -150,12 +183,13 @@ def main(argv: list[str] | None = None) -> int:
         for k in ("rps", "p50_ms", "p99_ms", "mean_batch", "server_encode_ms", "errors", "rejected_503",
                   "other_5xx"):
             result[f"c{c}_{k}"] = lv[k]
-    result["errors"] = sum(lv["errors"] for lv in levels.values())
+    result["errors"] = sum(lv["errors"] for levels_ in runs.values() for lv in levels_.values())
     if 1 in levels and 16 in levels:
         result["targets"] = {
             "c1_p50_ms_max": 1.5 * enc_ms + 10, "c1_p50_ok": levels[1]["p50_ms"] <= 1.5 * enc_ms + 10,
             "c16_rps_min": 1.5 * levels[1]["rps"], "c16_rps_ok": levels[16]["rps"] >= 1.5 * levels[1]["rps"],
-            "no_errors_ok": result["errors"] == 0 and all(lv["other_5xx"] == 0 for lv in levels.values()),
+            "no_errors_ok": result["errors"] == 0 and all(lv["other_5xx"] == 0 for levels_ in runs.values()
+                                                          for lv in levels_.values()),
         }
         print("targets:", json.dumps(result["targets"]))
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,21 @@ CHECKPOINT_FORMAT = "rpr-checkpoint/1"
 SEEDED_INIT = 0  # the seed of the untrained network used when no weights exist
 
 
+def set_encoder_threads(n: int) -> None:
+    """Use ``n`` intra-op threads for torch work started from the calling thread.
+
+    Call it first thing in every thread that will run the encoder (a pool initializer). PyTorch's
+    CPU build parallelises with OpenMP (libgomp), which gives each native thread that calls into
+    torch its own team. Once the teams hold more threads than there are cores, libgomp stops
+    spin-waiting between the network's many small parallel regions and every region pays a
+    futex wake-up: two 2-thread teams on 2 cores encoded at 66 ms a cloud where one team did
+    44 ms. One-thread workers have no team at all, so ``cores`` of them run side by side.
+    """
+    if n < 1:
+        raise ValueError(f"thread count must be at least 1, found {n}")
+    torch.set_num_threads(n)
+
+
 def state_digest(state_dict: dict[str, torch.Tensor]) -> str:
     """sha256 over the tensors' names, shapes and bytes: the identity of a set of weights.
 

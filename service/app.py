@@ -90,7 +90,8 @@ class Runtime:
     encoder: Any = None
     index: Any = None
     batcher: MicroBatcher | None = None
-    pool: ThreadPoolExecutor | None = None
+    pool: ThreadPoolExecutor | None = None  # parsing, preprocessing, search
+    encode_pool: ThreadPoolExecutor | None = None  # the encoder's workers: all torch work runs here
     weights_source: str | None = None
     reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
 
@@ -111,6 +112,26 @@ def _load_encoder(weights: Path | None):
     from model.encoder import Encoder
 
     return Encoder.from_pretrained(weights=str(weights) if weights else None)
+
+
+def _encode_pool(settings: ServiceSettings) -> ThreadPoolExecutor:
+    """The encoder's worker threads, each set to ``torch_threads`` before its first torch call.
+
+    Loading, warm-up and encoding all run here, never on the event loop's thread or the
+    preprocessing pool: every other thread that touched torch would add an OpenMP team, and
+    more team threads than cores make libgomp give up spin-waiting (see set_encoder_threads).
+    """
+    from model.encoder import set_encoder_threads
+
+    return ThreadPoolExecutor(settings.encode_workers, thread_name_prefix="rpr-encode",
+                              initializer=set_encoder_threads, initargs=(settings.torch_threads,))
+
+
+def _prepare_pool(settings: ServiceSettings) -> ThreadPoolExecutor:
+    from index.store import set_search_threads
+
+    return ThreadPoolExecutor(settings.prepare_threads, thread_name_prefix="rpr-prepare",
+                              initializer=set_search_threads, initargs=(1,))
 
 
 def _warm_up(encoder) -> None:
@@ -136,24 +157,40 @@ def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         settings.check_paths()
-        rt.encoder = encoder if encoder is not None else _load_encoder(settings.weights)
-        rt.weights_source = str(getattr(rt.encoder, "source", settings.weights or "default"))
-        rt.index = _open_index(settings.index_dir, rt.encoder)
-        rt.pool = ThreadPoolExecutor(settings.prepare_threads, thread_name_prefix="rpr-prepare")
-        await rt.run(_warm_up, rt.encoder)  # the first forward pass is slow; pay it before serving
-        rt.batcher = MicroBatcher(rt.encoder.encode, max_batch=settings.max_batch,
-                                  max_wait_s=settings.max_wait_ms / 1e3, max_queue=settings.queue_size,
-                                  on_batch=rt.metrics.observe_batch)
-        rt.metrics.queue_depth.set_function(lambda: rt.batcher.depth if rt.batcher else 0)
-        await rt.batcher.start()
-        log.info("ready", extra={"index_dir": str(settings.index_dir), "index_id": rt.index.index_id,
-                                 "submaps": rt.index.info().get("count"),
-                                 "weights_digest": rt.encoder.weights_digest})
+        loop = asyncio.get_running_loop()
+        rt.encode_pool = _encode_pool(settings)
+        try:
+            rt.encoder = encoder if encoder is not None else await loop.run_in_executor(
+                rt.encode_pool, _load_encoder, settings.weights)
+            rt.weights_source = str(getattr(rt.encoder, "source", settings.weights or "default"))
+            rt.index = _open_index(settings.index_dir, rt.encoder)
+            rt.pool = _prepare_pool(settings)
+            # the first forward pass of each worker is slow; pay it before serving
+            await asyncio.gather(*(loop.run_in_executor(rt.encode_pool, _warm_up, rt.encoder)
+                                   for _ in range(settings.encode_workers)))
+            rt.batcher = MicroBatcher(rt.encoder.encode, max_batch=settings.max_batch,
+                                      max_wait_s=settings.max_wait_ms / 1e3, max_queue=settings.queue_size,
+                                      workers=settings.encode_workers, executor=rt.encode_pool,
+                                      on_batch=rt.metrics.observe_batch)
+            rt.metrics.queue_depth.set_function(lambda: rt.batcher.depth if rt.batcher else 0)
+            rt.metrics.encoders_busy.set_function(lambda: rt.batcher.busy if rt.batcher else 0)
+            await rt.batcher.start()
+            log.info("ready", extra={"index_dir": str(settings.index_dir), "index_id": rt.index.index_id,
+                                     "submaps": rt.index.info().get("count"),
+                                     "weights_digest": rt.encoder.weights_digest,
+                                     "encode_workers": settings.encode_workers,
+                                     "torch_threads": settings.torch_threads})
+        except BaseException:  # a failed start must not leave worker threads behind
+            rt.encode_pool.shutdown(wait=False, cancel_futures=True)
+            if rt.pool is not None:
+                rt.pool.shutdown(wait=False, cancel_futures=True)
+            raise
         try:
             yield
         finally:
             await rt.batcher.stop()
             rt.pool.shutdown(wait=False, cancel_futures=True)
+            rt.encode_pool.shutdown(wait=True)
             rt.batcher = None
             rt.index = None
 

@@ -1,9 +1,11 @@
 """An asyncio micro-batcher: requests that arrive close together share one encoder call.
 
-Each request puts its clouds on a bounded queue and awaits a future. One consumer task takes
-the first waiting group, waits at most ``max_wait`` for more (up to ``max_batch`` clouds), and
-runs the encoder on a dedicated worker thread so the event loop keeps serving. A full queue
-raises :class:`OverloadedError` at once (the route answers 503) instead of piling up work.
+Each request puts its clouds on a bounded queue and awaits a future. One consumer task waits
+for a free encoder worker, takes the first waiting group, waits at most ``max_wait`` for more (up
+to ``max_batch`` clouds), and runs the encoder on that worker's thread so the event loop keeps
+serving. Batches are formed only when a worker is free, so requests that arrive while every
+worker is busy join the next batch instead of queueing behind each other one by one. A full
+queue raises :class:`OverloadedError` at once (the route answers 503) instead of piling up work.
 """
 
 from __future__ import annotations
@@ -43,39 +45,54 @@ class MicroBatcher:
     """Group concurrent encode requests into batches, off the event loop.
 
     Args:
-        encode: ``(n, P, 3) -> (n, dim)``; called on one worker thread, never concurrently.
+        encode: ``(n, P, 3) -> (n, dim)``; called from up to ``workers`` threads at once.
         max_batch: most clouds per call (a group larger than this runs alone).
         max_wait_s: longest wait for more clouds once one is waiting.
         max_queue: most clouds waiting; past it :meth:`submit` raises ``OverloadedError``.
+        workers: encoder calls in flight at once.
+        executor: the threads to run them on (at least ``workers`` of them, already set up for
+            torch, see ``model.encoder.set_encoder_threads``); default: a pool of its own.
         on_batch: optional ``(batch_size, seconds)`` callback, for metrics.
     """
 
     def __init__(self, encode: Callable[[np.ndarray], np.ndarray], *, max_batch: int = 16,
-                 max_wait_s: float = 0.002, max_queue: int = 64,
+                 max_wait_s: float = 0.002, max_queue: int = 64, workers: int = 1,
+                 executor: ThreadPoolExecutor | None = None,
                  on_batch: Callable[[int, float], None] | None = None):
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, found {workers}")
         self._encode = encode
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
+        self.workers = workers
         self._on_batch = on_batch
         self._jobs: asyncio.Queue[_Job] | None = None
         self._waiting = 0  # clouds queued, not yet taken by the consumer
         self._task: asyncio.Task | None = None
-        # One thread: torch already spreads a batch over the cores; two calls would fight.
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rpr-encode")
+        self._free: asyncio.Semaphore | None = None  # one permit per idle worker
+        self._calls: set[asyncio.Task] = set()  # encoder calls in flight
+        self._own_pool = executor is None
+        self._pool = executor or ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rpr-encode")
 
     @property
     def depth(self) -> int:
         """Clouds waiting for the encoder."""
         return self._waiting
 
+    @property
+    def busy(self) -> int:
+        """Encoder calls in flight."""
+        return len(self._calls)
+
     async def start(self) -> None:
         """Start the consumer task on the running loop."""
         self._jobs = asyncio.Queue()
+        self._free = asyncio.Semaphore(self.workers)
         self._task = asyncio.create_task(self._run(), name="rpr-batcher")
 
     async def stop(self) -> None:
-        """Stop taking work; fail what is still queued and release the worker thread."""
+        """Stop taking work: calls in flight finish, what is still queued fails, threads are released."""
         if self._task is not None:
             self._task.cancel()
             try:
@@ -83,13 +100,14 @@ class MicroBatcher:
             except asyncio.CancelledError:
                 pass
             self._task = None
+        if self._calls:
+            await asyncio.gather(*self._calls, return_exceptions=True)
         if self._jobs is not None:
             while not self._jobs.empty():
-                job = self._jobs.get_nowait()
-                if not job.future.done():
-                    job.future.set_exception(NotReadyError("the service is shutting down"))
+                _fail(self._jobs.get_nowait())
         self._waiting = 0
-        self._pool.shutdown(wait=True)
+        if self._own_pool:
+            self._pool.shutdown(wait=True)
 
     async def submit(self, clouds: np.ndarray) -> BatchResult:
         """Encode ``clouds`` (n, P, 3), batched with whatever else is waiting.
@@ -111,30 +129,47 @@ class MicroBatcher:
         return await job.future
 
     async def _run(self) -> None:
-        assert self._jobs is not None
+        assert self._jobs is not None and self._free is not None
         loop = asyncio.get_running_loop()
         carry: _Job | None = None  # a job that did not fit the previous batch
-        while True:
-            first = carry or await self._jobs.get()
-            carry = None
-            batch, size = [first], len(first.clouds)
-            deadline = loop.time() + self.max_wait_s
-            while size < self.max_batch:
-                timeout = deadline - loop.time()
-                try:
-                    job = self._jobs.get_nowait() if timeout <= 0 else await asyncio.wait_for(
-                        self._jobs.get(), timeout)
-                except (asyncio.QueueEmpty, TimeoutError):
-                    break
-                if size + len(job.clouds) > self.max_batch:
-                    carry = job
-                    break
-                batch.append(job)
-                size += len(job.clouds)
-            self._waiting -= size
-            await self._dispatch(loop, batch, size)
+        batch: list[_Job] = []
+        try:
+            while True:
+                await self._free.acquire()  # form a batch only once a worker can take it
+                first = carry or await self._jobs.get()
+                carry = None
+                batch, size = [first], len(first.clouds)
+                deadline = loop.time() + self.max_wait_s
+                while size < self.max_batch:
+                    timeout = deadline - loop.time()
+                    try:
+                        job = self._jobs.get_nowait() if timeout <= 0 else await asyncio.wait_for(
+                            self._jobs.get(), timeout)
+                    except (asyncio.QueueEmpty, TimeoutError):
+                        break
+                    if size + len(job.clouds) > self.max_batch:
+                        carry = job
+                        break
+                    batch.append(job)
+                    size += len(job.clouds)
+                self._waiting -= size
+                call = asyncio.create_task(self._dispatch(loop, batch))
+                batch = []
+                self._calls.add(call)
+                call.add_done_callback(self._calls.discard)
+        except asyncio.CancelledError:
+            for job in [*batch, *([carry] if carry else [])]:  # taken off the queue, never dispatched
+                _fail(job)
+            raise
 
-    async def _dispatch(self, loop: asyncio.AbstractEventLoop, batch: list[_Job], size: int) -> None:
+    async def _dispatch(self, loop: asyncio.AbstractEventLoop, batch: list[_Job]) -> None:
+        assert self._free is not None
+        try:
+            await self._call(loop, batch)
+        finally:
+            self._free.release()
+
+    async def _call(self, loop: asyncio.AbstractEventLoop, batch: list[_Job]) -> None:
         live = [j for j in batch if not j.future.cancelled()]  # clients that went away
         if not live:
             return
@@ -158,3 +193,8 @@ class MicroBatcher:
                 j.future.set_result(BatchResult(out[offset:offset + n], seconds * 1e3,
                                                 (start - j.enqueued) * 1e3, len(clouds)))
             offset += n
+
+
+def _fail(job: _Job) -> None:
+    if not job.future.done():
+        job.future.set_exception(NotReadyError("the service is shutting down"))

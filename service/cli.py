@@ -17,6 +17,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="bind address (RPR_HOST, default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (RPR_PORT, default 8000; 0 = any free port)")
     p.add_argument("--settings", help="YAML or JSON settings file (RPR_SETTINGS_FILE)")
+    p.add_argument("--encode-workers", type=int,
+                   help="encoder calls side by side (RPR_ENCODE_WORKERS, default: the cores, at most 8)")
+    p.add_argument("--torch-threads", type=int,
+                   help="torch threads per encoder call (RPR_TORCH_THREADS, default 1); "
+                        "--encode-workers 1 --torch-threads 2 answers a lone request soonest")
     p.add_argument("--check", action="store_true",
                    help="load the encoder and the index, report, and exit (0 when they fit)")
     return p
@@ -40,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         settings = load_settings(args.settings, index_dir=args.index_dir, weights=args.weights,
-                                 host=args.host, port=args.port)
+                                 host=args.host, port=args.port, encode_workers=args.encode_workers,
+                                 torch_threads=args.torch_threads)
         configure_logging(settings.log_level, settings.log_json)
         settings.check_paths()
         if args.check:
@@ -54,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     from service.app import create_app
 
     app = create_app(settings)
-    # One process: the encoder and the index are loaded once; concurrency comes from batching.
+    # One process: the encoder and the index are loaded once; concurrency comes from the
+    # encoder workers and from batching.
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
                             access_log=False, timeout_graceful_shutdown=10)
     server = uvicorn.Server(config)

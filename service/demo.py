@@ -89,10 +89,15 @@ def _index_fits(index_dir: Path, encoder, runs: list[str]) -> bool:
         return False
 
 
-def start_server(index_dir: Path, port: int, log_path: Path) -> subprocess.Popen:
-    """``python -m service.cli`` on 127.0.0.1:port, logging to ``log_path``."""
+def start_server(index_dir: Path, port: int, log_path: Path,
+                 settings: dict[str, str] | None = None) -> subprocess.Popen:
+    """``python -m service.cli`` on 127.0.0.1:port, logging to ``log_path``.
+
+    ``settings`` are extra ``RPR_*`` environment variables; the caller's own are not inherited.
+    """
     env = {k: v for k, v in os.environ.items() if not k.startswith("RPR_")}
     env.update(RPR_INDEX_DIR=str(index_dir), RPR_PORT=str(port), RPR_HOST="127.0.0.1")
+    env.update(settings or {})
     log = open(log_path, "w")  # noqa: SIM115 - handed to the child, closed with it
     return subprocess.Popen([sys.executable, "-m", "service.cli"], env=env, stdout=log,
                             stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parents[1])

@@ -18,6 +18,7 @@ class Metrics:
         batch_size: clouds per encoder call.
         search: seconds per index search (with metadata).
         queue_depth: clouds waiting for the encoder (read at scrape time).
+        encoders_busy: encoder calls in flight (read at scrape time).
     """
 
     content_type = CONTENT_TYPE_LATEST
@@ -37,6 +38,7 @@ class Metrics:
                                 buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.5),
                                 registry=r)
         self.queue_depth = Gauge("rpr_queue_depth", "Clouds waiting for the encoder", registry=r)
+        self.encoders_busy = Gauge("rpr_encoders_busy", "Encoder calls in flight", registry=r)
         self.rejected = Counter("rpr_overloaded_total", "Requests refused with 503 (queue full)",
                                 registry=r)
 

@@ -54,10 +54,25 @@ def _read_file(path: Path) -> dict[str, Any]:
     return data
 
 
+def default_encode_workers() -> int:
+    """One single-threaded encoder worker per usable core, at most 8 (each holds ~0.3 GB at peak).
+
+    Measured on 2 cores (bench/load.py --configs): two 1-thread workers serve more requests per
+    second under load than one 2-thread worker, which is faster only for a lone request.
+    """
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 8))
+
+
 class ServiceSettings(BaseSettings):
     """Everything the service reads at start; validated before anything is loaded."""
 
-    model_config = SettingsConfigDict(env_prefix="RPR_", extra="forbid", validate_default=True)
+    # env_ignore_empty: `RPR_X=` (compose's `${RPR_X:-}`) means "not set", not an empty value
+    model_config = SettingsConfigDict(env_prefix="RPR_", extra="forbid", validate_default=True,
+                                      env_ignore_empty=True)
 
     index_dir: Path = Field(Path("index_data"), description="folder written by `rpr-index build`")
     weights: Path | None = Field(None, description="encoder checkpoint; none = packaged or seeded")
@@ -71,6 +86,9 @@ class ServiceSettings(BaseSettings):
     queue_size: int = Field(64, ge=1, description="clouds waiting to be encoded; past it, 503")
     retry_after_s: int = Field(1, ge=1, description="Retry-After sent with 503")
     prepare_threads: int = Field(2, ge=1, le=64, description="threads parsing and preprocessing")
+    encode_workers: int = Field(default_factory=lambda: default_encode_workers(), ge=1, le=64,
+                                description="encoder calls running side by side (default: the cores, at most 8)")
+    torch_threads: int = Field(1, ge=1, le=64, description="torch threads inside each encoder call")
     admin_key: SecretStr | None = Field(None, description="enables POST /admin/reload")
     log_level: str = "INFO"
     log_json: bool = True

@@ -99,3 +99,63 @@ def test_a_failing_batch_fails_its_requests_only():
         return ok
 
     assert float(asyncio.run(go()).descriptors[0, 0]) == 7
+
+
+def test_workers_run_calls_side_by_side_and_keep_answers_apart():
+    fn = _SlowSum(0.1)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=1, max_wait_s=0.0, max_queue=8, workers=2)
+        await b.start()
+        t = time.perf_counter()
+        out = await asyncio.gather(*(b.submit(_clouds([i])) for i in range(4)))
+        wall = time.perf_counter() - t
+        await b.stop()
+        return out, wall
+
+    out, wall = asyncio.run(go())
+    assert [float(r.descriptors[0, 0]) for r in out] == [0, 1, 2, 3]
+    assert len(fn.threads) == 2
+    # 4 calls of 0.1 s: one worker needs 0.4 s, two need 0.2 s
+    assert wall < 0.35, wall
+
+
+def test_requests_arriving_while_workers_are_busy_join_the_next_batch():
+    fn = _SlowSum(0.15)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=8, max_wait_s=0.0, max_queue=32, workers=1)
+        await b.start()
+        first = asyncio.create_task(b.submit(_clouds([0])))
+        await asyncio.sleep(0.05)  # the only worker is busy with the first
+        rest = [asyncio.create_task(b.submit(_clouds([i]))) for i in range(1, 6)]
+        await asyncio.gather(first, *rest)
+        await b.stop()
+
+    asyncio.run(go())
+    assert fn.sizes == [1, 5]  # not five batches of one queued behind each other
+
+
+def test_stop_lets_calls_in_flight_finish_and_fails_the_queued():
+    from service.errors import NotReadyError
+
+    fn = _SlowSum(0.2)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=1, max_wait_s=0.0, max_queue=8, workers=1)
+        await b.start()
+        running = asyncio.create_task(b.submit(_clouds([1])))
+        await asyncio.sleep(0.05)
+        queued = asyncio.create_task(b.submit(_clouds([2])))
+        await asyncio.sleep(0)
+        await b.stop()
+        return await running, await asyncio.gather(queued, return_exceptions=True)
+
+    done, (queued,) = asyncio.run(go())
+    assert float(done.descriptors[0, 0]) == 1
+    assert isinstance(queued, NotReadyError)
+
+
+def test_workers_must_be_positive():
+    with pytest.raises(ValueError, match="at least 1"):
+        MicroBatcher(_SlowSum(), workers=0)

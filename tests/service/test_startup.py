@@ -63,6 +63,18 @@ def test_empty_admin_key_means_no_admin_route(monkeypatch):
     assert load_settings().admin_key is None
 
 
+def test_empty_variables_mean_unset_as_compose_passes_them(monkeypatch):
+    from service.settings import default_encode_workers
+
+    monkeypatch.setenv("RPR_ENCODE_WORKERS", "")  # docker/compose.yaml: ${RPR_ENCODE_WORKERS:-}
+    monkeypatch.setenv("RPR_TORCH_THREADS", "2")
+    s = load_settings()
+    assert s.encode_workers == default_encode_workers() and s.torch_threads == 2
+    monkeypatch.setenv("RPR_ENCODE_WORKERS", "x")
+    with pytest.raises(ConfigError, match="encode_workers"):
+        load_settings()
+
+
 def _run(args, env_extra=None):
     env = {k: v for k, v in os.environ.items() if not k.startswith("RPR_")}
     env.update(env_extra or {})
