@@ -4,8 +4,10 @@ Each request puts its clouds on a bounded queue and awaits a future. One consume
 for a free encoder worker, takes the first waiting group, waits at most ``max_wait`` for more (up
 to ``max_batch`` clouds), and runs the encoder on that worker's thread so the event loop keeps
 serving. Batches are formed only when a worker is free, so requests that arrive while every
-worker is busy join the next batch instead of queueing behind each other one by one. A full
-queue raises :class:`OverloadedError` at once (the route answers 503) instead of piling up work.
+worker is busy join the next batch instead of queueing behind each other one by one; what is
+waiting is shared among the idle workers, because on a CPU two calls side by side finish
+sooner than one call of twice the size (the encoder's cost per cloud hardly falls with the
+batch). A full queue raises :class:`OverloadedError` at once (the route answers 503) instead of piling up work.
 """
 
 from __future__ import annotations
@@ -139,15 +141,16 @@ class MicroBatcher:
                 first = carry or await self._jobs.get()
                 carry = None
                 batch, size = [first], len(first.clouds)
+                limit = self._share()
                 deadline = loop.time() + self.max_wait_s
-                while size < self.max_batch:
+                while size < limit:
                     timeout = deadline - loop.time()
                     try:
                         job = self._jobs.get_nowait() if timeout <= 0 else await asyncio.wait_for(
                             self._jobs.get(), timeout)
                     except (asyncio.QueueEmpty, TimeoutError):
                         break
-                    if size + len(job.clouds) > self.max_batch:
+                    if size + len(job.clouds) > limit:
                         carry = job
                         break
                     batch.append(job)
@@ -161,6 +164,11 @@ class MicroBatcher:
             for job in [*batch, *([carry] if carry else [])]:  # taken off the queue, never dispatched
                 _fail(job)
             raise
+
+    def _share(self) -> int:
+        """Most clouds for the batch being formed: the waiting clouds split over idle workers."""
+        idle = max(1, self.workers - len(self._calls))  # this batch's worker included
+        return max(1, min(self.max_batch, -(-self._waiting // idle)))
 
     async def _dispatch(self, loop: asyncio.AbstractEventLoop, batch: list[_Job]) -> None:
         assert self._free is not None

@@ -159,3 +159,18 @@ def test_stop_lets_calls_in_flight_finish_and_fails_the_queued():
 def test_workers_must_be_positive():
     with pytest.raises(ValueError, match="at least 1"):
         MicroBatcher(_SlowSum(), workers=0)
+
+
+def test_waiting_clouds_are_shared_among_idle_workers():
+    fn = _SlowSum(0.1)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=16, max_wait_s=0.01, max_queue=32, workers=2)
+        await b.start()
+        out = await asyncio.gather(*(b.submit(_clouds([i])) for i in range(4)))
+        await b.stop()
+        return out
+
+    out = asyncio.run(go())
+    assert [float(r.descriptors[0, 0]) for r in out] == [0, 1, 2, 3]
+    assert sorted(fn.sizes) == [2, 2] and len(fn.threads) == 2  # not one call of 4
