@@ -5,7 +5,9 @@
 1. simulates the small town (``model.data.synth``) into ``./demo/map`` (kept for re-runs),
 2. builds an index from every run but the last (``./demo/index``),
 3. starts ``rpr-serve`` on a free loopback port in a subprocess,
-4. posts the last run's raw KITTI scans, driven on its own route and so at other headings,
+4. posts scans of the last run, driven on its own route and so at other headings: raw single
+   KITTI scans as the sensor gives them, then the run's accumulated 20 m submaps (what a
+   vehicle that keeps a local map of its last 20 m would send, and what the map is made of),
 5. prints true and answered positions, the error and the rank of the first match within 25 m,
 6. stops the server.
 """
@@ -20,6 +22,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -120,44 +123,79 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> dict
     raise SystemExit(f"the server at {url} was not ready after {timeout:.0f} s")
 
 
-def run_queries(url: str, dataset: Path, query_run: str, index_dir: Path, limit: int) -> list[dict]:
-    """Post the query run's raw scans; one row per scan for the table."""
+@dataclass(frozen=True)
+class Query:
+    """One scan to post, with where it was really taken."""
+
+    label: str
+    path: Path
+    east: float
+    north: float
+    yaw: float | None  # radians, None where unknown
+    fmt: str
+    preprocessed: bool
+
+
+def spread(items: list, limit: int) -> list:
+    """At most ``limit`` items evenly spaced over ``items`` (the whole route, not its start)."""
+    if len(items) <= limit:
+        return list(items)
+    return [items[int(i)] for i in np.linspace(0, len(items) - 1, limit).round()]
+
+
+def raw_scan_queries(dataset: Path, run: str, limit: int) -> list[Query]:
+    """The run's raw single scans (KITTI format, sensor frame, need preprocessing)."""
+    from model.data.layout import read_scan_poses
+
+    return [Query(str(p.timestamp), p.path, p.x, p.y, p.yaw, "kitti", False)
+            for p in spread(read_scan_poses(dataset / run), limit)]
+
+
+def submap_queries(dataset: Path, run: str, limit: int) -> list[Query]:
+    """The run's accumulated 20 m submaps (benchmark form, oxford format)."""
+    from model.data.layout import read_run
+
+    return [Query(str(s.timestamp), s.path, s.easting, s.northing, s.heading, "oxford", True)
+            for s in spread(read_run(dataset / run), limit)]
+
+
+def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
+    """Post each query; one row per query for the table."""
     import httpx
 
     from index.store import MapIndex
-    from model.data.layout import read_scan_poses
 
     with MapIndex.open(index_dir, expected_spec=None) as idx:
         stored = idx.records()
     pos = np.array([[r.x, r.y] for r in stored])  # x = easting, y = northing, as the scan poses
     rows = []
     with httpx.Client(base_url=url, timeout=60) as client:
-        for pose in read_scan_poses(dataset / query_run)[:limit]:
-            east, north = pose.x, pose.y
-            r = client.post("/localize", params={"format": "kitti", "top_k": 25},
-                            content=pose.path.read_bytes(),
+        for q in queries:
+            r = client.post("/localize", params={"format": q.fmt, "top_k": 25,
+                                                 "preprocessed": str(q.preprocessed).lower()},
+                            content=q.path.read_bytes(),
                             headers={"content-type": "application/octet-stream"})
             if r.status_code != 200:
-                rows.append({"scan": pose.timestamp, "error": r.json()["error"]["code"]})
+                rows.append({"scan": q.label, "error": r.json()["error"]["code"]})
                 continue
             body = r.json()
             ans = body["answer"]["position"]
-            dists = [math.hypot(m["position"]["x"] - east, m["position"]["y"] - north)
+            dists = [math.hypot(m["position"]["x"] - q.east, m["position"]["y"] - q.north)
                      for m in body["matches"]]
             rank = next((i + 1 for i, d in enumerate(dists) if d <= TRUE_MATCH_M), None)
-            nearest = stored[int(np.argmin(np.hypot(pos[:, 0] - east, pos[:, 1] - north)))]
+            nearest = stored[int(np.argmin(np.hypot(pos[:, 0] - q.east, pos[:, 1] - q.north)))]
             rows.append({
-                "scan": pose.timestamp, "true": (east, north), "answer": (ans["x"], ans["y"]),
-                "error_m": math.hypot(ans["x"] - east, ans["y"] - north), "rank": rank,
-                "nearest_m": math.hypot(nearest.x - east, nearest.y - north),
-                "heading_deg": None if nearest.yaw is None else _angle_deg(pose.yaw, nearest.yaw),
+                "scan": q.label, "true": (q.east, q.north), "answer": (ans["x"], ans["y"]),
+                "error_m": math.hypot(ans["x"] - q.east, ans["y"] - q.north), "rank": rank,
+                "nearest_m": math.hypot(nearest.x - q.east, nearest.y - q.north),
+                "heading_deg": None if nearest.yaw is None or q.yaw is None else _angle_deg(q.yaw, nearest.yaw),
                 "ms": body["timings_ms"]["total"],
             })
     return rows
 
 
-def print_table(rows: list[dict], weights: str) -> None:
-    print()
+def print_table(rows: list[dict], title: str) -> None:
+    print(f"\n{title}")
     print(f"{'scan':>18} {'true E, N (m)':>17} {'answer E, N (m)':>17} {'error m':>8} "
           f"{'rank<=25m':>9} {'map dist m':>10} {'d-heading':>9} {'ms':>6}")
     for r in rows:
@@ -177,17 +215,14 @@ def print_table(rows: list[dict], weights: str) -> None:
               f"of those {hits} answered within {TRUE_MATCH_M:.0f} m at rank 1, "
               f"{sum(1 for r in near if r['rank'] is not None)} within the top 25. "
               f"Median error {np.median([r['error_m'] for r in done]):.1f} m.")
-    print(f"weights: {weights}")
-    if weights.startswith("seeded-init"):
-        print("(untrained, seeded network: no trained weights are packaged yet, so the answers are "
-              "only as good as a random rotation-invariant network makes them)")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, default=Path("demo"), help="work folder (default ./demo)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--queries", type=int, default=8, help="raw scans to send (default 8)")
+    p.add_argument("--queries", type=int, default=8,
+                   help="raw scans, and then submaps, to send (default 8 of each)")
     p.add_argument("--rebuild", action="store_true", help="simulate the town again")
     args = p.parse_args(argv)
 
@@ -205,8 +240,15 @@ def main(argv: list[str] | None = None) -> int:
         ready = wait_ready(url, proc)
         print(f"ready: index {ready['index_id']}, weights {ready['weights_source']} "
               f"({ready['weights_digest'][:12]}); querying run {query_run}, not in the map", flush=True)
-        rows = run_queries(url, dataset, query_run, index_dir, args.queries)
-        print_table(rows, f"{ready['weights_source']} (digest {ready['weights_digest'][:12]})")
+        print_table(run_queries(url, raw_scan_queries(dataset, query_run, args.queries), index_dir),
+                    f"Raw single scans of run {query_run} (KITTI format, preprocessed by the service):")
+        print_table(run_queries(url, submap_queries(dataset, query_run, args.queries), index_dir),
+                    f"Accumulated 20 m submaps of run {query_run} (benchmark form, as the map is made of):")
+        weights = ready["weights_source"]
+        print(f"\nweights: {weights} (digest {ready['weights_digest'][:12]})")
+        if str(weights).startswith("seeded-init"):
+            print("(untrained, seeded network: no trained weights are packaged, so the answers are only "
+                  "as good as a random rotation-invariant network makes them)")
     finally:
         proc.terminate()
         try:

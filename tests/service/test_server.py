@@ -107,3 +107,33 @@ def test_content_length_over_the_limit_is_refused_before_the_body_is_sent(serve)
             reply += chunk
     assert reply.startswith("HTTP/1.1 413"), reply[:200]
     assert '"payload_too_large"' in reply
+
+
+def test_demo_queries_find_rotated_places_and_rank_them(serve, index_dirs, tmp_path):
+    from service.demo import Query, run_queries, spread
+
+    assert spread(list(range(10)), 4) == [0, 3, 6, 9] and spread([1, 2], 5) == [1, 2]
+    queries = []
+    for i in (1, 5):
+        path = tmp_path / f"{i}.bin"
+        path.write_bytes(oxford_bytes(rotate_z(place_cloud(i), 1.0 + i)))
+        queries.append(Query(str(i), path, east=20.0 * i, north=5.0, yaw=None, fmt="oxford",
+                             preprocessed=True))
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\0" * 10)
+    queries.append(Query("bad", bad, 0.0, 0.0, None, "oxford", True))
+    rows = run_queries(serve(), queries, index_dirs[0])
+    assert [r["rank"] for r in rows[:2]] == [1, 1]
+    assert all(r["error_m"] == 0.0 and r["nearest_m"] == 0.0 for r in rows[:2])
+    assert rows[2] == {"scan": "bad", "error": "scan_format"}
+
+
+def test_demo_reads_both_kinds_of_query_from_a_simulated_run(small_town):
+    from service.demo import raw_scan_queries, submap_queries
+
+    run = sorted(p.name for p in small_town.iterdir() if (p / "pointcloud_20m").is_dir())[-1]
+    raw = raw_scan_queries(small_town, run, 3)
+    subs = submap_queries(small_town, run, 3)
+    assert len(raw) == 3 and all(q.fmt == "kitti" and not q.preprocessed and q.path.is_file() for q in raw)
+    assert len(subs) == 3 and all(q.fmt == "oxford" and q.preprocessed and q.path.is_file() for q in subs)
+    assert len({q.label for q in subs}) == 3  # spread over the run, not one submap thrice
