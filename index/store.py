@@ -176,6 +176,15 @@ class MapIndex:
         }
 
 
+def set_search_threads(n: int) -> None:
+    """Use ``n`` OpenMP threads for FAISS searches started from the calling thread.
+
+    A server searches one request's few descriptors at a time: a thread team for that costs
+    more in wake-ups than it saves, and its spinning threads would take cores from the encoder.
+    """
+    faiss.omp_set_num_threads(int(n))
+
+
 def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
     flags = faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY if mmap else 0
     try:
