@@ -26,6 +26,7 @@ import numpy as np
 
 from index import kinds
 from index.atomic import replace_dir, staging_dir
+from index.lock import writer_lock
 from index.records import SubmapRecord
 from index.sources import MapItem, read_map
 from index.store import MapIndex, write_index_dir
@@ -73,27 +74,28 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
     Returns:
         A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput.
     """
-    t0 = time.perf_counter()
-    out_dir = Path(out_dir)
-    layout, items = read_map(map_dir, fmt)
-    prepare_config = prepare_config or PrepareConfig()
-    chosen, reason = kinds.choose_kind(kind, len(items))
-    log.info("index kind %s (%s)", chosen, reason)
-    descriptors, stats = encode_items(items, encoder, work_dir_for(out_dir), batch_size=batch_size,
-                                      workers=workers, progress=progress, prepare_config=prepare_config,
-                                      resume=resume)
-    ids = np.arange(len(items), dtype=np.int64)
-    index, params = kinds.make_index(chosen, encoder.spec.dim, train=descriptors)
-    index.add_with_ids(descriptors, ids)
-    records = [_record(int(i), it) for i, it in zip(ids, items, strict=True)]
-    manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
-                       next_id=len(items), sources=[str(Path(map_dir).resolve())],
-                       preprocess=prepare_config.to_dict())
-    shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
-    wall = time.perf_counter() - t0
-    return {"index_dir": str(out_dir), "index_id": manifest["index_id"], "layout": layout,
-            "count": len(items), "kind": chosen, "kind_reason": reason, **stats,
-            "total_s": round(wall, 3)}
+    with writer_lock(out_dir, "build"):
+        t0 = time.perf_counter()
+        out_dir = Path(out_dir)
+        layout, items = read_map(map_dir, fmt)
+        prepare_config = prepare_config or PrepareConfig()
+        chosen, reason = kinds.choose_kind(kind, len(items))
+        log.info("index kind %s (%s)", chosen, reason)
+        descriptors, stats = encode_items(items, encoder, work_dir_for(out_dir), batch_size=batch_size,
+                                          workers=workers, progress=progress, prepare_config=prepare_config,
+                                          resume=resume)
+        ids = np.arange(len(items), dtype=np.int64)
+        index, params = kinds.make_index(chosen, encoder.spec.dim, train=descriptors)
+        index.add_with_ids(descriptors, ids)
+        records = [_record(int(i), it) for i, it in zip(ids, items, strict=True)]
+        manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
+                           next_id=len(items), sources=[str(Path(map_dir).resolve())],
+                           preprocess=prepare_config.to_dict())
+        shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
+        wall = time.perf_counter() - t0
+        return {"index_dir": str(out_dir), "index_id": manifest["index_id"], "layout": layout,
+                "count": len(items), "kind": chosen, "kind_reason": reason, **stats,
+                "total_s": round(wall, 3)}
 
 
 def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLike, *, batch_size: int = 16,
@@ -104,37 +106,38 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
     Scans whose source file is already in the index are skipped. The index must have been
     built with the same encoder weights (IndexMismatchError otherwise).
     """
-    index_dir = Path(index_dir)
-    current = MapIndex.open(index_dir, expected_spec=encoder.spec,
-                            expected_weights_digest=encoder.weights_digest, mmap=False)
-    try:
-        manifest = current.manifest
-        prepare_config = prepare_config or PrepareConfig(**manifest.get("preprocess", {}))
-        records = current.records()
-        index = current.faiss_index
-    finally:
-        current.close()
-    layout, items = read_map(more_dir, fmt)
-    known = {r.source for r in records}
-    fresh = [it for it in items if str(it.path.resolve()) not in known]
-    if len(fresh) < len(items):
-        log.info("skipping %d scans already in the index", len(items) - len(fresh))
-    descriptors, stats = encode_items(fresh, encoder, work_dir_for(index_dir), batch_size=batch_size,
-                                      workers=workers, progress=progress, prepare_config=prepare_config,
-                                      resume=resume)
-    next_id = int(manifest.get("next_id", max((r.id for r in records), default=-1) + 1))
-    ids = np.arange(next_id, next_id + len(fresh), dtype=np.int64)
-    if len(fresh):
-        index.add_with_ids(descriptors, ids)
-    records += [_record(int(i), it) for i, it in zip(ids, fresh, strict=True)]
-    new_manifest = _commit(index_dir, index, records, encoder=encoder, kind=manifest["kind"],
-                           params=manifest["params"], next_id=next_id + len(fresh),
-                           sources=manifest.get("sources", []) + [str(Path(more_dir).resolve())],
-                           preprocess=prepare_config.to_dict())
-    shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
-    return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
-            "added": len(fresh), "skipped": len(items) - len(fresh), "count": len(records),
-            "ids": [int(ids[0]), int(ids[-1])] if len(ids) else [], **stats}
+    with writer_lock(index_dir, "add"):
+        index_dir = Path(index_dir)
+        current = MapIndex.open(index_dir, expected_spec=encoder.spec,
+                                expected_weights_digest=encoder.weights_digest, mmap=False)
+        try:
+            manifest = current.manifest
+            prepare_config = prepare_config or PrepareConfig(**manifest.get("preprocess", {}))
+            records = current.records()
+            index = current.faiss_index
+        finally:
+            current.close()
+        layout, items = read_map(more_dir, fmt)
+        known = {r.source for r in records}
+        fresh = [it for it in items if str(it.path.resolve()) not in known]
+        if len(fresh) < len(items):
+            log.info("skipping %d scans already in the index", len(items) - len(fresh))
+        descriptors, stats = encode_items(fresh, encoder, work_dir_for(index_dir), batch_size=batch_size,
+                                          workers=workers, progress=progress, prepare_config=prepare_config,
+                                          resume=resume)
+        next_id = int(manifest.get("next_id", max((r.id for r in records), default=-1) + 1))
+        ids = np.arange(next_id, next_id + len(fresh), dtype=np.int64)
+        if len(fresh):
+            index.add_with_ids(descriptors, ids)
+        records += [_record(int(i), it) for i, it in zip(ids, fresh, strict=True)]
+        new_manifest = _commit(index_dir, index, records, encoder=encoder, kind=manifest["kind"],
+                               params=manifest["params"], next_id=next_id + len(fresh),
+                               sources=manifest.get("sources", []) + [str(Path(more_dir).resolve())],
+                               preprocess=prepare_config.to_dict())
+        shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
+        return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
+                "added": len(fresh), "skipped": len(items) - len(fresh), "count": len(records),
+                "ids": [int(ids[0]), int(ids[-1])] if len(ids) else [], **stats}
 
 
 def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
@@ -143,36 +146,37 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
     Raises:
         IndexError_: when some ids are not in the index (nothing is removed then).
     """
-    index_dir = Path(index_dir)
-    current = MapIndex.open(index_dir, expected_spec=None, mmap=False)
-    try:
-        manifest = current.manifest
-        records = current.records()
-        index = current.faiss_index
-    finally:
-        current.close()
-    drop = {int(i) for i in ids}
-    unknown = sorted(drop - {r.id for r in records})
-    if unknown:
-        raise IndexError_(f"{index_dir}: ids {_short(unknown)} are not in the index (it holds {len(records)} submaps); nothing removed")
-    stored = kinds.stored_ids(index)
-    vectors = kinds.stored_vectors(index)
-    keep = ~np.isin(stored, np.fromiter(drop, dtype=np.int64))
-    kept_vectors = np.ascontiguousarray(vectors[keep])
-    new_index, params = kinds.make_index(manifest["kind"], index.d,
-                                         train=kept_vectors if len(kept_vectors) else vectors)
-    if keep.any():
-        new_index.add_with_ids(kept_vectors, stored[keep])
-    kept_records = [r for r in records if r.id not in drop]
+    with writer_lock(index_dir, "remove"):
+        index_dir = Path(index_dir)
+        current = MapIndex.open(index_dir, expected_spec=None, mmap=False)
+        try:
+            manifest = current.manifest
+            records = current.records()
+            index = current.faiss_index
+        finally:
+            current.close()
+        drop = {int(i) for i in ids}
+        unknown = sorted(drop - {r.id for r in records})
+        if unknown:
+            raise IndexError_(f"{index_dir}: ids {_short(unknown)} are not in the index (it holds {len(records)} submaps); nothing removed")
+        stored = kinds.stored_ids(index)
+        vectors = kinds.stored_vectors(index)
+        keep = ~np.isin(stored, np.fromiter(drop, dtype=np.int64))
+        kept_vectors = np.ascontiguousarray(vectors[keep])
+        new_index, params = kinds.make_index(manifest["kind"], index.d,
+                                             train=kept_vectors if len(kept_vectors) else vectors)
+        if keep.any():
+            new_index.add_with_ids(kept_vectors, stored[keep])
+        kept_records = [r for r in records if r.id not in drop]
 
-    # the new manifest names the encoder that made the stored descriptors
-    made_by = SimpleNamespace(spec=DescriptorSpec.from_dict(manifest["spec"]), config=manifest["encoder"]["config"],
-                              weights_digest=manifest["encoder"]["weights_digest"])
-    new_manifest = _commit(index_dir, new_index, kept_records, encoder=made_by, kind=manifest["kind"],
-                           params=params or manifest["params"], next_id=manifest["next_id"],
-                           sources=manifest.get("sources", []), preprocess=manifest.get("preprocess", {}))
-    return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
-            "count": len(kept_records)}
+        # the new manifest names the encoder that made the stored descriptors
+        made_by = SimpleNamespace(spec=DescriptorSpec.from_dict(manifest["spec"]), config=manifest["encoder"]["config"],
+                                  weights_digest=manifest["encoder"]["weights_digest"])
+        new_manifest = _commit(index_dir, new_index, kept_records, encoder=made_by, kind=manifest["kind"],
+                               params=params or manifest["params"], next_id=manifest["next_id"],
+                               sources=manifest.get("sources", []), preprocess=manifest.get("preprocess", {}))
+        return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
+                "count": len(kept_records)}
 
 
 def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, batch_size: int = 16,

@@ -75,3 +75,9 @@ class IndexCorruptError(IndexError_):
     """An index whose files are missing or fail their checksums."""
 
     code = "index_corrupt"
+
+
+class IndexBusyError(IndexError_):
+    """Another build, add or remove is writing the same index directory."""
+
+    code = "index_busy"

@@ -1,0 +1,55 @@
+"""One writer per index directory: ``build``, ``add`` and ``remove`` take an exclusive lock.
+
+Two writers of the same folder would each encode into the same work directory and swap in
+their own result, so one user's submaps silently vanish. The lock is an ``flock`` on a sibling
+file, so it is released by the kernel when its process exits, however it exits: a crashed
+build never leaves a stale lock behind. Readers (the service, ``query``) never take it; they
+see the old index or the new one, thanks to the atomic swap.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from model.errors import IndexBusyError
+
+
+def lock_path_for(index_dir: Path) -> Path:
+    """The lock file of ``index_dir`` (next to it: the folder itself is replaced by a swap)."""
+    index_dir = Path(index_dir)
+    return index_dir.parent / f".{index_dir.name}.lock"
+
+
+@contextmanager
+def writer_lock(index_dir: str | Path, operation: str) -> Iterator[None]:
+    """Hold the exclusive writer lock of ``index_dir`` for ``operation`` (build, add, remove).
+
+    Raises:
+        IndexBusyError: another process (or thread) holds it; its pid and operation are named.
+    """
+    path = lock_path_for(Path(index_dir))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "an unknown process"
+            raise IndexBusyError(
+                f"{index_dir} is being written by {holder}; wait for it to finish (one build, "
+                f"add or remove at a time per index folder)") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{operation} (pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S')})"
+                  .encode(), 0)
+        try:
+            yield
+        finally:
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
