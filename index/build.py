@@ -90,7 +90,7 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         records = [_record(int(i), it) for i, it in zip(ids, items, strict=True)]
         manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
                            next_id=len(items), sources=[str(Path(map_dir).resolve())],
-                           preprocess=prepare_config.to_dict())
+                           preprocess=prepare_config.to_dict(), kind_requested=kind)
         shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
         wall = time.perf_counter() - t0
         return {"index_dir": str(out_dir), "index_id": manifest["index_id"], "layout": layout,
@@ -127,16 +127,27 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
                                           resume=resume)
         next_id = int(manifest.get("next_id", max((r.id for r in records), default=-1) + 1))
         ids = np.arange(next_id, next_id + len(fresh), dtype=np.int64)
-        if len(fresh):
+        kind, params = manifest["kind"], manifest["params"]
+        switch = kinds.kind_for_new_size(manifest.get("kind_requested"), kind, params, len(records) + len(fresh))
+        if switch is not None:  # rebuild FAISS from what it holds plus the new descriptors
+            kind, reason = switch
+            log.info("index kind %s (%s)", kind, reason)
+            all_ids = np.concatenate([kinds.stored_ids(index), ids])
+            all_vectors = np.concatenate([kinds.stored_vectors(index), descriptors])
+            index, params = kinds.make_index(kind, index.d, train=all_vectors)
+            index.add_with_ids(all_vectors, all_ids)
+        elif len(fresh):
             index.add_with_ids(descriptors, ids)
         records += [_record(int(i), it) for i, it in zip(ids, fresh, strict=True)]
-        new_manifest = _commit(index_dir, index, records, encoder=encoder, kind=manifest["kind"],
-                               params=manifest["params"], next_id=next_id + len(fresh),
+        new_manifest = _commit(index_dir, index, records, encoder=encoder, kind=kind,
+                               params=params, next_id=next_id + len(fresh),
                                sources=manifest.get("sources", []) + [str(Path(more_dir).resolve())],
-                               preprocess=prepare_config.to_dict())
+                               preprocess=prepare_config.to_dict(),
+                               kind_requested=manifest.get("kind_requested"))
         shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
                 "added": len(fresh), "skipped": len(items) - len(fresh), "count": len(records),
+                "kind": kind, "kind_reason": switch[1] if switch else "kept",
                 "ids": [int(ids[0]), int(ids[-1])] if len(ids) else [], **stats}
 
 
@@ -163,7 +174,13 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
         vectors = kinds.stored_vectors(index)
         keep = ~np.isin(stored, np.fromiter(drop, dtype=np.int64))
         kept_vectors = np.ascontiguousarray(vectors[keep])
-        new_index, params = kinds.make_index(manifest["kind"], index.d,
+        kind = manifest["kind"]
+        switch = kinds.kind_for_new_size(manifest.get("kind_requested"), kind, manifest["params"],
+                                         int(keep.sum()))
+        if switch is not None:
+            kind = switch[0]
+            log.info("index kind %s (%s)", kind, switch[1])
+        new_index, params = kinds.make_index(kind, index.d,
                                              train=kept_vectors if len(kept_vectors) else vectors)
         if keep.any():
             new_index.add_with_ids(kept_vectors, stored[keep])
@@ -172,11 +189,13 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
         # the new manifest names the encoder that made the stored descriptors
         made_by = SimpleNamespace(spec=DescriptorSpec.from_dict(manifest["spec"]), config=manifest["encoder"]["config"],
                                   weights_digest=manifest["encoder"]["weights_digest"])
-        new_manifest = _commit(index_dir, new_index, kept_records, encoder=made_by, kind=manifest["kind"],
-                               params=params or manifest["params"], next_id=manifest["next_id"],
-                               sources=manifest.get("sources", []), preprocess=manifest.get("preprocess", {}))
+        new_manifest = _commit(index_dir, new_index, kept_records, encoder=made_by, kind=kind,
+                               params=params if switch is not None else (params or manifest["params"]),
+                               next_id=manifest["next_id"], sources=manifest.get("sources", []),
+                               preprocess=manifest.get("preprocess", {}),
+                               kind_requested=manifest.get("kind_requested"))
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
-                "count": len(kept_records)}
+                "count": len(kept_records), "kind": kind}
 
 
 def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, batch_size: int = 16,
@@ -286,12 +305,13 @@ def _record(submap_id: int, it: MapItem) -> SubmapRecord:
 
 
 def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: str, params: dict,
-            next_id: int, sources: list[str], preprocess: dict) -> dict:
+            next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None) -> dict:
     staged = staging_dir(target)
     try:
         manifest = write_index_dir(staged, index, records, spec=encoder.spec, encoder_config=encoder.config,
                                    weights_digest=encoder.weights_digest, kind=kind, params=params,
-                                   next_id=next_id, sources=sources, preprocess=preprocess)
+                                   next_id=next_id, sources=sources, preprocess=preprocess,
+                                   kind_requested=kind_requested)
         replace_dir(staged, target)
     finally:
         shutil.rmtree(staged, ignore_errors=True)

@@ -61,6 +61,23 @@ def choose_kind(kind: str, count: int) -> tuple[str, str]:
     return kind, f"requested: {kind}"
 
 
+def kind_for_new_size(requested: str | None, kind: str, params: dict, count: int) -> tuple[str, str] | None:
+    """The kind an index should be rebuilt as once it holds ``count`` descriptors, or None to keep it.
+
+    Only an index whose kind was chosen automatically (``requested == "auto"``) changes: across
+    AUTO_FLAT_LIMIT it switches between flat and IVF, and an IVF index that has grown to twice
+    the cells it was trained for is re-trained, since its cells (and its search time) grow with it.
+    """
+    if requested != "auto":
+        return None
+    wanted, reason = choose_kind("auto", count)
+    if wanted != kind:
+        return wanted, f"{reason} (was {kind})"
+    if kind == "ivf" and ivf_nlist(count) >= 2 * int(params.get("nlist", 0)):
+        return "ivf", f"auto: grew to {count} submaps, re-trained with {ivf_nlist(count)} cells (was {params.get('nlist')})"
+    return None
+
+
 def ivf_nlist(count: int) -> int:
     """Number of IVF cells: ~4 sqrt(n), with at least 39 training points per cell (FAISS' advice)."""
     return max(1, min(int(4 * math.sqrt(max(count, 1))), count // 39))

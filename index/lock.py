@@ -3,8 +3,11 @@
 Two writers of the same folder would each encode into the same work directory and swap in
 their own result, so one user's submaps silently vanish. The lock is an ``flock`` on a sibling
 file, so it is released by the kernel when its process exits, however it exits: a crashed
-build never leaves a stale lock behind. Readers (the service, ``query``) never take it; they
-see the old index or the new one, thanks to the atomic swap.
+build never leaves a stale lock behind. The holder deletes the file before it lets go; a
+writer that locked a file which was deleted meanwhile notices (its inode is no longer the
+path's) and starts again, so two writers never hold locks on two different files. Readers
+(the service, ``query``) never take it; they see the old index or the new one, thanks to the
+atomic swap.
 """
 
 from __future__ import annotations
@@ -34,22 +37,38 @@ def writer_lock(index_dir: str | Path, operation: str) -> Iterator[None]:
     """
     path = lock_path_for(Path(index_dir))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _acquire(path, index_dir)
     try:
+        os.pwrite(fd, f"{operation} (pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S')})"
+                  .encode(), 0)
+        yield
+    finally:
+        try:
+            path.unlink()  # while still holding it: see the module docstring
+        except FileNotFoundError:
+            pass
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def _acquire(path: Path, index_dir) -> int:
+    """An open, exclusively flocked descriptor of the file now at ``path``."""
+    for _ in range(100):
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "an unknown process"
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another writer"
+            os.close(fd)
             raise IndexBusyError(
                 f"{index_dir} is being written by {holder}; wait for it to finish (one build, "
                 f"add or remove at a time per index folder)") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{operation} (pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S')})"
-                  .encode(), 0)
         try:
-            yield
-        finally:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
             os.ftruncate(fd, 0)
-            fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)
+            return fd
+        os.close(fd)  # the holder we waited on deleted that file as it let go: open the new one
+    raise IndexBusyError(f"{index_dir}: could not take the writer lock {path}; it keeps changing hands")

@@ -201,8 +201,12 @@ def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
 
 def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[SubmapRecord], *,
                     spec: DescriptorSpec, encoder_config: dict, weights_digest: str, kind: str,
-                    params: dict, next_id: int, sources: list[str], preprocess: dict) -> dict:
+                    params: dict, next_id: int, sources: list[str], preprocess: dict,
+                    kind_requested: str | None = None) -> dict:
     """Write a complete index into the empty directory ``out_dir``; returns its manifest.
+
+    ``kind_requested`` ("auto" or a kind) is kept so that ``add`` and ``remove`` can re-choose
+    an automatically chosen kind as the map grows or shrinks.
 
     The caller swaps the directory into place (see ``index.atomic.replace_dir``).
     """
@@ -217,6 +221,7 @@ def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[Subma
         out_dir, spec=spec, encoder_config=encoder_config, weights_digest=weights_digest,
         count=faiss_index.ntotal, kind=kind, params=params, next_id=next_id,
         bbox=bounding_box(records), sources=sources, preprocess=preprocess,
+        extra={"kind_requested": kind_requested} if kind_requested else None,
     )
     write_manifest(out_dir, manifest)
     return manifest

@@ -52,4 +52,10 @@ def test_the_lock_dies_with_its_process(tmp_path):
         except IndexBusyError:
             assert time.monotonic() < deadline, "the lock outlived its process"
             time.sleep(0.05)
-    assert lock_path_for(target).read_text() == ""  # nobody holds it now
+    assert not lock_path_for(target).exists()  # the last holder removed it
+
+
+def test_the_lock_file_is_removed_after_use(tmp_path):
+    with writer_lock(tmp_path / "idx", "build"):
+        assert "build (pid" in lock_path_for(tmp_path / "idx").read_text()
+    assert list(tmp_path.iterdir()) == []

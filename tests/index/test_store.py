@@ -170,3 +170,46 @@ def test_replace_dir_swaps_in_the_new_index(tmp_path, small_map, encoder, monkey
     assert MapIndex.open(tmp_path / "idx").index_id != first["index_id"]
     assert len(reader) == 16 and reader.get(0) is not None
     assert sorted(p.name for p in tmp_path.iterdir()) == ["idx", "map"]
+
+
+def test_kind_for_new_size_rechooses_only_automatic_kinds():
+    from index.kinds import kind_for_new_size
+
+    assert kind_for_new_size(None, "flat", {}, 500_000) is None  # built before the field existed
+    assert kind_for_new_size("flat", "flat", {}, 500_000) is None  # asked for by name: kept
+    kind, reason = kind_for_new_size("auto", "flat", {}, 250_000)
+    assert kind == "ivf" and "was flat" in reason
+    assert kind_for_new_size("auto", "ivf", {"nlist": 1788, "nprobe": 16}, 150_000)[0] == "flat"
+    assert kind_for_new_size("auto", "ivf", {"nlist": 2000, "nprobe": 16}, 300_000) is None
+    kind, reason = kind_for_new_size("auto", "ivf", {"nlist": 2000, "nprobe": 16}, 1_000_000)
+    assert kind == "ivf" and "4000 cells (was 2000)" in reason
+
+
+def test_an_auto_index_switches_kind_when_add_and_remove_cross_the_limit(tmp_path, encoder, monkeypatch):
+    from index import kinds
+
+    monkeypatch.setattr(kinds, "AUTO_FLAT_LIMIT", 10)
+    first = write_submap_map(tmp_path / "a", runs=1, per_run=8, seed=1)
+    more = write_submap_map(tmp_path / "b", runs=1, per_run=5, seed=2)
+    index_dir = tmp_path / "idx"
+    build_index(tmp_path / "a", index_dir, encoder, progress=False)
+    assert MapIndex.open(index_dir).kind == "flat"
+    summary = add_to_index(index_dir, tmp_path / "b", encoder, progress=False)
+    assert summary["kind"] == "ivf" and "was flat" in summary["kind_reason"]
+    idx = _consistent(index_dir)
+    assert idx.kind == "ivf" and idx.manifest["kind_requested"] == "auto" and len(idx) == 13
+    _, ids = idx.search(encoder.encode(list(first.values()) + list(more.values())), 1)
+    assert ids[:, 0].tolist() == list(range(13))  # old and new submaps all found after the rebuild
+    assert remove_from_index(index_dir, [0, 1, 2, 3])["kind"] == "flat"
+    assert _consistent(index_dir).kind == "flat"
+
+
+def test_a_kind_asked_for_by_name_is_kept_as_the_index_grows(tmp_path, encoder, monkeypatch):
+    from index import kinds
+
+    monkeypatch.setattr(kinds, "AUTO_FLAT_LIMIT", 10)
+    write_submap_map(tmp_path / "a", runs=1, per_run=8, seed=1)
+    write_submap_map(tmp_path / "b", runs=1, per_run=5, seed=2)
+    build_index(tmp_path / "a", tmp_path / "idx", encoder, kind="flat", progress=False)
+    assert add_to_index(tmp_path / "idx", tmp_path / "b", encoder, progress=False)["kind"] == "flat"
+    assert _consistent(tmp_path / "idx").manifest["kind_requested"] == "flat"
