@@ -1,10 +1,13 @@
 # The localisation service on CPU. Build:  docker build -t rpr .
-# Run:  docker run -p 8000:8000 -v "$PWD/index_data:/data/index:ro" rpr
+# Run:  rpr-index build MAP --out indexes/map && docker run -p 8000:8000 -v "$PWD/indexes:/data/indexes:ro" rpr
 # (or docker compose -f docker/compose.yaml up, which builds the index first)
+# The volume is the folder *above* the index: a build swaps the index folder in by rename,
+# which a mount point cannot be, and keeps its staging folder and writer lock beside it; an
+# admin reload also needs to see the new folder, not the old one a direct mount would pin.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
-    RPR_INDEX_DIR=/data/index RPR_MAP_DIR=/data/map RPR_HOST=0.0.0.0 RPR_PORT=8000
+    RPR_INDEX_DIR=/data/indexes/map RPR_MAP_DIR=/data/map RPR_HOST=0.0.0.0 RPR_PORT=8000
 
 WORKDIR /app
 # CPU-only torch first, from PyTorch's CPU wheel index, so the project install does not pull CUDA.
@@ -16,10 +19,10 @@ COPY service ./service
 RUN pip install . && python -m service.cli --version
 
 COPY docker/entrypoint.sh /usr/local/bin/rpr-entrypoint
-RUN useradd --create-home --uid 10001 rpr && mkdir -p /data/index /data/map && chown -R rpr /data
+RUN useradd --create-home --uid 10001 rpr && mkdir -p /data/indexes /data/map && chown -R rpr /data
 USER rpr
 
-VOLUME ["/data/index"]
+VOLUME ["/data/indexes"]
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
   CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"RPR_PORT\", \"8000\")}/ready', timeout=2)"

@@ -112,13 +112,13 @@ async def run_level(url: str, bodies: list[bytes], concurrency: int, n: int) -> 
     }
 
 
-def serve_and_load(index_dir: Path, bodies: list[bytes], args, settings: dict[str, str]) -> dict:
-    """Start a server with ``settings`` (RPR_* variables), run every concurrency level, stop it."""
+def serve_and_load(index_dir: Path, bodies: list[bytes], args, name: str) -> dict:
+    """Start a server with configuration ``name``, run every concurrency level, stop it."""
     from service.demo import _free_port, start_server, wait_ready
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = start_server(index_dir, port, args.work / "bench_server.log", settings)
+    proc = start_server(index_dir, port, args.work / f"bench_server_{name}.log", CONFIGS[name])
     levels = {}
     try:
         wait_ready(url, proc)
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         if name not in CONFIGS:
             p.error(f"unknown configuration {name!r}; expected some of {', '.join(CONFIGS)}")
         print(f"-- configuration {name}: {CONFIGS[name] or 'service defaults'}", flush=True)
-        runs[name] = serve_and_load(index_dir, bodies, args, CONFIGS[name])
+        runs[name] = serve_and_load(index_dir, bodies, args, name)
 
     print(f"\n{'config':>10} {'concurrency':>11} {'requests':>8} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'batch':>6} {'errors':>6} {'503':>5}")

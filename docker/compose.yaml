@@ -8,7 +8,7 @@ services:
     command: ["build-index"]
     volumes:
       - ${RPR_MAP:-../data/map}:/data/map:ro
-      - index:/data/index
+      - index:/data/indexes   # the index is /data/indexes/map (see the Dockerfile)
     restart: "no"
 
   serve:
@@ -25,7 +25,7 @@ services:
     ports:
       - "${RPR_PORT:-8000}:8000"
     volumes:
-      - index:/data/index:ro
+      - index:/data/indexes:ro
     restart: unless-stopped
 
 volumes:

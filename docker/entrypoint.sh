@@ -6,7 +6,7 @@
 set -euo pipefail
 
 PY="${RPR_PYTHON:-python}"
-INDEX_DIR="${RPR_INDEX_DIR:-/data/index}"
+INDEX_DIR="${RPR_INDEX_DIR:-/data/indexes/map}"
 MAP_DIR="${RPR_MAP_DIR:-/data/map}"
 export RPR_INDEX_DIR="$INDEX_DIR"
 

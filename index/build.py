@@ -74,6 +74,7 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
     Returns:
         A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput.
     """
+    Path(out_dir).resolve().parent.mkdir(parents=True, exist_ok=True)  # a new index may need its parent
     with writer_lock(out_dir, "build"):
         t0 = time.perf_counter()
         out_dir = Path(out_dir)

@@ -12,7 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
-EXIT_CODES = {"dataset": 4, "index_mismatch": 5, "index_corrupt": 6, "index": 7, "config": 8, "checkpoint": 8}
+EXIT_CODES = {"dataset": 4, "index_mismatch": 5, "index_corrupt": 6, "index": 7, "config": 8, "checkpoint": 8,
+              "index_busy": 10}  # busy: another build/add/remove holds the folder; retry later
 EXIT_SCAN = 9  # every scan_* and point_count error
 EXIT_VERIFY_FAILED = 1
 

@@ -188,11 +188,13 @@ def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
         try:
             yield
         finally:
-            await rt.batcher.stop()
-            rt.pool.shutdown(wait=False, cancel_futures=True)
-            rt.encode_pool.shutdown(wait=True)
-            rt.batcher = None
-            rt.index = None
+            try:
+                await rt.batcher.stop()  # calls in flight finish; what is queued gets 503
+            finally:
+                rt.pool.shutdown(wait=False, cancel_futures=True)
+                rt.encode_pool.shutdown(wait=False, cancel_futures=True)  # idle once stop() returned
+                rt.batcher = None
+                rt.index = None
 
     app = FastAPI(title="rpr", version=_version(), lifespan=lifespan,
                   description="Rotation-invariant LiDAR place recognition: post a scan, get where it was taken.")

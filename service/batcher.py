@@ -1,13 +1,22 @@
 """An asyncio micro-batcher: requests that arrive close together share one encoder call.
 
 Each request puts its clouds on a bounded queue and awaits a future. One consumer task waits
-for a free encoder worker, takes the first waiting group, waits at most ``max_wait`` for more (up
-to ``max_batch`` clouds), and runs the encoder on that worker's thread so the event loop keeps
-serving. Batches are formed only when a worker is free, so requests that arrive while every
-worker is busy join the next batch instead of queueing behind each other one by one; what is
-waiting is shared among the idle workers, because on a CPU two calls side by side finish
-sooner than one call of twice the size (the encoder's cost per cloud hardly falls with the
-batch). A full queue raises :class:`OverloadedError` at once (the route answers 503) instead of piling up work.
+for a free encoder worker, takes the first waiting group and runs the encoder on that worker's
+thread so the event loop keeps serving. Batches are formed only when a worker is free, so
+requests that arrive while every worker is busy join the next batch instead of queueing behind
+each other one by one.
+
+How much goes into one batch depends on the number of workers:
+
+- one worker (a GPU, or one worker using every core): wait at most ``max_wait`` for more
+  clouds, up to ``max_batch``, since batching is the only way to share the hardware;
+- several workers (the CPU default): no waiting, and the waiting clouds are shared evenly over
+  the workers, ``ceil(waiting / workers)`` each, because two calls side by side finish sooner
+  than one call of twice the size when the encoder's cost per cloud hardly falls with the batch.
+
+A full queue raises :class:`OverloadedError` at once (the route answers 503) instead of piling
+up work. Every submitted future is resolved: with descriptors, with the encoder's error, or with
+:class:`NotReadyError` when the batcher stops.
 """
 
 from __future__ import annotations
@@ -94,14 +103,14 @@ class MicroBatcher:
         self._task = asyncio.create_task(self._run(), name="rpr-batcher")
 
     async def stop(self) -> None:
-        """Stop taking work: calls in flight finish, what is still queued fails, threads are released."""
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
-            self._task = None
+        """Stop taking work: calls in flight finish, what is still queued fails, threads are released.
+
+        A stopped batcher cannot be started again when it owns its thread pool.
+        """
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            await asyncio.wait({task})  # not `await task`: that would swallow a cancel aimed at us
         if self._calls:
             await asyncio.gather(*self._calls, return_exceptions=True)
         if self._jobs is not None:
@@ -118,7 +127,7 @@ class MicroBatcher:
             OverloadedError: the queue holds ``max_queue`` clouds already.
             NotReadyError: the batcher is not running.
         """
-        if self._jobs is None or self._task is None:
+        if self._jobs is None or self._task is None or self._task.done():
             raise NotReadyError("the encoder is not running")
         n = len(clouds)
         # A group bigger than the whole queue is still accepted when the queue is empty.
@@ -141,14 +150,11 @@ class MicroBatcher:
                 first = carry or await self._jobs.get()
                 carry = None
                 batch, size = [first], len(first.clouds)
-                limit = self._share()
-                deadline = loop.time() + self.max_wait_s
+                limit, wait_s = self._limit()
+                deadline = loop.time() + wait_s
                 while size < limit:
-                    timeout = deadline - loop.time()
-                    try:
-                        job = self._jobs.get_nowait() if timeout <= 0 else await asyncio.wait_for(
-                            self._jobs.get(), timeout)
-                    except (asyncio.QueueEmpty, TimeoutError):
+                    job = await self._next_job(deadline - loop.time())
+                    if job is None:
                         break
                     if size + len(job.clouds) > limit:
                         carry = job
@@ -159,22 +165,45 @@ class MicroBatcher:
                 call = asyncio.create_task(self._dispatch(loop, batch))
                 batch = []
                 self._calls.add(call)
-                call.add_done_callback(self._calls.discard)
         except asyncio.CancelledError:
             for job in [*batch, *([carry] if carry else [])]:  # taken off the queue, never dispatched
                 _fail(job)
             raise
 
-    def _share(self) -> int:
-        """Most clouds for the batch being formed: the waiting clouds split over idle workers."""
-        idle = max(1, self.workers - len(self._calls))  # this batch's worker included
-        return max(1, min(self.max_batch, -(-self._waiting // idle)))
+    def _limit(self) -> tuple[int, float]:
+        """(most clouds for the batch being formed, how long to wait for more); see the module doc."""
+        if self.workers == 1:
+            return self.max_batch, self.max_wait_s
+        share = -(-self._waiting // self.workers)  # what is waiting (first job included), shared
+        return max(1, min(self.max_batch, share)), 0.0
+
+    async def _next_job(self, timeout: float) -> _Job | None:
+        """The next queued job, waiting at most ``timeout`` seconds; None when there is none."""
+        assert self._jobs is not None
+        if timeout <= 0:
+            try:
+                return self._jobs.get_nowait()
+            except asyncio.QueueEmpty:
+                return None
+        try:
+            # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow the consumer's own
+            # cancellation when get() has just finished, and stop() would then wait forever
+            async with asyncio.timeout(timeout):
+                return await self._jobs.get()
+        except TimeoutError:
+            return None
 
     async def _dispatch(self, loop: asyncio.AbstractEventLoop, batch: list[_Job]) -> None:
         assert self._free is not None
         try:
             await self._call(loop, batch)
+        except Exception:
+            log.exception("encoder batch of %d requests failed outside the encoder", len(batch))
         finally:
+            for job in batch:  # whatever went wrong, nobody waits forever
+                if not job.future.done():
+                    job.future.set_exception(NotReadyError("the encoder call was aborted; retry"))
+            self._calls.discard(asyncio.current_task())  # before the permit: _limit counts calls
             self._free.release()
 
     async def _call(self, loop: asyncio.AbstractEventLoop, batch: list[_Job]) -> None:
@@ -192,8 +221,6 @@ class MicroBatcher:
                     j.future.set_exception(exc)
             return
         seconds = time.perf_counter() - start
-        if self._on_batch is not None:
-            self._on_batch(len(clouds), seconds)
         offset = 0
         for j in live:
             n = len(j.clouds)
@@ -201,6 +228,8 @@ class MicroBatcher:
                 j.future.set_result(BatchResult(out[offset:offset + n], seconds * 1e3,
                                                 (start - j.enqueued) * 1e3, len(clouds)))
             offset += n
+        if self._on_batch is not None:  # after the answers: a metrics failure must not lose them
+            self._on_batch(len(clouds), seconds)
 
 
 def _fail(job: _Job) -> None:

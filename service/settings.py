@@ -82,7 +82,9 @@ class ServiceSettings(BaseSettings):
     max_points: int = Field(1_000_000, ge=1, description="scans with more points get 422")
     max_batch_files: int = Field(32, ge=1, le=1024, description="scans per /localize/batch")
     max_batch: int = Field(16, ge=1, le=256, description="clouds per encoder call")
-    max_wait_ms: float = Field(2.0, ge=0.0, le=1000.0, description="wait to fill a batch")
+    max_wait_ms: float = Field(2.0, ge=0.0, le=1000.0,
+                               description="wait to fill a batch (one encoder worker only: with "
+                                           "several, a request goes to an idle worker at once)")
     queue_size: int = Field(64, ge=1, description="clouds waiting to be encoded; past it, 503")
     retry_after_s: int = Field(1, ge=1, description="Retry-After sent with 503")
     prepare_threads: int = Field(2, ge=1, le=64, description="threads parsing and preprocessing")

@@ -59,3 +59,30 @@ def test_the_lock_file_is_removed_after_use(tmp_path):
     with writer_lock(tmp_path / "idx", "build"):
         assert "build (pid" in lock_path_for(tmp_path / "idx").read_text()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_add_or_remove_on_a_mistyped_path_creates_nothing(tmp_path, encoder):
+    from model.errors import IndexError_
+
+    with pytest.raises(IndexError_, match="no such folder"):
+        remove_from_index(tmp_path / "typo" / "idx", [1])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_symlink_and_its_folder_share_one_lock(tmp_path):
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    with writer_lock(tmp_path / "real", "build"), pytest.raises(IndexBusyError):
+        with writer_lock(tmp_path / "link", "add"):
+            pass
+
+
+def test_a_lock_file_replaced_under_a_holder_is_not_deleted_by_it(tmp_path):
+    target = tmp_path / "idx"
+    with writer_lock(target, "build"):
+        lock_path_for(target).unlink()  # someone removes the file by hand mid-build ...
+        with writer_lock(target, "add"):  # ... so a second writer can lock a new one
+            with writer_lock(tmp_path / "other", "build"):
+                pass
+        lock_path_for(target).write_text("someone else's")
+    assert lock_path_for(target).read_text() == "someone else's"  # the first holder left it alone

@@ -173,4 +173,112 @@ def test_waiting_clouds_are_shared_among_idle_workers():
 
     out = asyncio.run(go())
     assert [float(r.descriptors[0, 0]) for r in out] == [0, 1, 2, 3]
-    assert sorted(fn.sizes) == [2, 2] and len(fn.threads) == 2  # not one call of 4
+    # shared over the workers (at most ceil(4 / 2) each), not one call of 4
+    assert max(fn.sizes) == 2 and sum(fn.sizes) == 4 and len(fn.threads) == 2
+
+
+def test_a_single_worker_waits_max_wait_for_more_clouds():
+    fn = _SlowSum(0.01)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=8, max_wait_s=0.3, max_queue=8, workers=1)
+        await b.start()
+        first = asyncio.create_task(b.submit(_clouds([1])))
+        await asyncio.sleep(0.05)  # well inside the wait
+        second = await b.submit(_clouds([2]))
+        await first
+        await b.stop()
+        return second
+
+    assert asyncio.run(go()).batch_size == 2 and fn.sizes == [2]
+
+
+def test_several_workers_do_not_wait_for_more():
+    fn = _SlowSum(0.01)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=8, max_wait_s=5.0, max_queue=8, workers=2)
+        await b.start()
+        t = time.perf_counter()
+        await b.submit(_clouds([1]))
+        waited = time.perf_counter() - t
+        await b.stop()
+        return waited
+
+    assert asyncio.run(go()) < 1.0  # an idle second worker makes waiting pointless
+
+
+def test_stop_while_a_batch_is_being_gathered_does_not_hang():
+    # the consumer is cancelled inside its wait for more jobs, right after one arrived
+    fn = _SlowSum(0.01)
+
+    async def go():
+        b = MicroBatcher(fn, max_batch=8, max_wait_s=0.5, max_queue=32, workers=1)
+        await b.start()
+        tasks = [asyncio.create_task(b.submit(_clouds([i]))) for i in range(4)]
+        await asyncio.sleep(0)
+        await asyncio.wait_for(b.stop(), 5)
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    for _ in range(5):
+        results = asyncio.run(go())
+        assert len(results) == 4  # each either answered or refused, none left hanging
+
+
+def test_a_failure_outside_the_encoder_resolves_every_request():
+    from service.errors import NotReadyError
+
+    calls = []
+
+    def bad_metrics(size, seconds):
+        calls.append(size)
+        raise RuntimeError("metrics backend down")
+
+    async def go():
+        b = MicroBatcher(_SlowSum(0.01), max_batch=8, max_wait_s=0.05, max_queue=8, workers=1,
+                         on_batch=bad_metrics)
+        await b.start()
+        answered = await b.submit(_clouds([3]))  # the metrics fail after the answer is set
+        # clouds of different shapes cannot be concatenated into one batch
+        mixed = await asyncio.gather(b.submit(np.zeros((1, 1, 1))), b.submit(np.zeros((1, 2, 1))),
+                                     return_exceptions=True)
+        after = await b.submit(_clouds([4]))
+        await b.stop()
+        return answered, mixed, after
+
+    answered, mixed, after = asyncio.run(go())
+    assert float(answered.descriptors[0, 0]) == 3 and calls
+    assert all(isinstance(r, NotReadyError) for r in mixed)
+    assert float(after.descriptors[0, 0]) == 4  # the consumer kept going
+
+
+def test_stop_passes_on_a_cancel_aimed_at_its_caller():
+    async def go():
+        b = MicroBatcher(_SlowSum(0.5), max_batch=1, max_wait_s=0.0, max_queue=8, workers=1)
+        await b.start()
+        running = asyncio.create_task(b.submit(_clouds([1])))
+        await asyncio.sleep(0.05)
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(b.stop(), 0.1)  # stop waits for the 0.5 s call in flight
+        # stopping was cut short: the call in flight is abandoned and its request told so
+        return await asyncio.gather(running, return_exceptions=True)
+
+    from service.errors import NotReadyError
+
+    [result] = asyncio.run(go())
+    assert isinstance(result, NotReadyError)
+
+
+def test_submit_after_the_consumer_died_is_refused():
+    from service.errors import NotReadyError
+
+    async def go():
+        b = MicroBatcher(_SlowSum(0.01), workers=1)
+        await b.start()
+        b._task.cancel()
+        await asyncio.sleep(0)
+        with pytest.raises(NotReadyError):
+            await b.submit(_clouds([1]))
+        await b.stop()
+
+    asyncio.run(go())

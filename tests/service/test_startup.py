@@ -30,6 +30,25 @@ def test_mismatched_index_stops_start_up(make_settings, encoder, index_dirs):
         pass
 
 
+def test_a_start_that_fails_after_warm_up_leaves_no_worker_threads(make_settings, encoder, monkeypatch):
+    import threading
+    import time
+
+    from service.batcher import MicroBatcher
+
+    async def broken_start(self):
+        raise RuntimeError("the batcher could not start")
+
+    monkeypatch.setattr(MicroBatcher, "start", broken_start)
+    app = create_app(make_settings(encode_workers=2), encoder=encoder)
+    with pytest.raises(RuntimeError, match="could not start"), TestClient(app):
+        pass
+    deadline = time.monotonic() + 10
+    while any(t.name.startswith(("rpr-encode", "rpr-prepare")) for t in threading.enumerate()):
+        assert time.monotonic() < deadline, [t.name for t in threading.enumerate()]
+        time.sleep(0.05)
+
+
 def test_settings_env_over_file_over_defaults(tmp_path, monkeypatch):
     f = tmp_path / "rpr.yaml"
     f.write_text("index_dir: /from/file\nmax_batch: 8\nport: 9000\n")
@@ -103,3 +122,21 @@ def test_docker_entrypoint_checks_and_dispatches(index_dirs, tmp_path):
     assert r.returncode == 2 and "nomap" in r.stderr
     r = _run(["bash", script, "echo", "passthrough"], py)
     assert r.returncode == 0 and r.stdout.strip() == "passthrough"
+
+
+def test_docker_volume_is_the_folder_above_the_index():
+    """The index folder is swapped in by rename, which a mount point cannot be: mount its parent."""
+    import re
+
+    import yaml
+
+    dockerfile = (REPO / "Dockerfile").read_text()
+    index_dir = Path(re.search(r"RPR_INDEX_DIR=(\S+)", dockerfile).group(1))
+    volume = json.loads(re.search(r"^VOLUME (\[.*\])$", dockerfile, re.M).group(1))
+    assert volume == [str(index_dir.parent)]
+    entry = (REPO / "docker" / "entrypoint.sh").read_text()
+    assert f"RPR_INDEX_DIR:-{index_dir}}}" in entry
+    compose = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
+    for service in ("index", "serve"):
+        mounts = [v.split(":")[1] for v in compose["services"][service]["volumes"] if v.startswith("index:")]
+        assert mounts == [str(index_dir.parent)], (service, mounts)
