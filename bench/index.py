@@ -122,7 +122,9 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
     del flat
 
     t = time.perf_counter()
-    hnsw, params = make_index("hnsw", 256, count=10_000)  # the default parameters (efSearch 64) at every size
+    # one graph (M 32, efConstruction 80) at every size; efSearch is swept below, and the headline
+    # figures are taken at the efSearch the builder gives a map of this size (see builder_point)
+    hnsw, params = make_index("hnsw", 256, count=n)
     hnsw.add_with_ids(base, ids)
     build_s = time.perf_counter() - t
     timed_single(hnsw, queries[:50])  # warm-up
@@ -133,7 +135,7 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
         ms, top = timed_single(hnsw, queries)
         sweep[ef] = {"ms_p50": round(float(np.percentile(ms, 50)), 3), "ms_p99": round(float(np.percentile(ms, 99)), 3),
                      "recall_at_1": round(float((top == exact[:, 0]).mean()), 4)}
-    default = sweep[params["efSearch"]]
+    default = sweep[params["efSearch"]] if params["efSearch"] in sweep else sweep[EF_SWEEP[0]]
     enough = [ef for ef in EF_SWEEP if sweep[ef]["recall_at_1"] >= 0.99]
     del hnsw, inner
 
@@ -167,6 +169,22 @@ def bench_search(n: int, n_queries: int, flat_timed: int, seed: int = 0) -> dict
         "ivf_params": ivf_params, "ivf_nprobe_sweep": {str(k): v for k, v in probes.items()},
         "load_average_1m": round(os.getloadavg()[0], 2),  # other work on the machine inflates p99
     }
+
+
+def builder_point(r: dict, n: int) -> None:
+    """Set the headline hnsw_* figures of ``r`` to the sweep point at the builder's efSearch for n.
+
+    `rpr-index build --kind hnsw` uses efSearch 64 up to 200k submaps and 512 beyond; the
+    headline must describe what a user gets, not a setting the builder never uses.
+    """
+    from index.kinds import hnsw_params
+
+    ef = hnsw_params(n)["efSearch"]
+    point = r.get("hnsw_ef_search_sweep", {}).get(str(ef))
+    if point is None:
+        return
+    r["hnsw_params"] = {**r.get("hnsw_params", {}), "efSearch": ef}
+    r.update(hnsw_ms_p50=point["ms_p50"], hnsw_ms_p99=point["ms_p99"], hnsw_recall_at_1=point["recall_at_1"])
 
 
 def target_rows(r: dict) -> list[str]:
@@ -212,8 +230,11 @@ def main() -> None:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         RESULTS.write_text(json.dumps(results, indent=2) + "\n")  # after each size: 1M takes long
 
+    for name, r in results["sizes"].items():  # also sizes measured by an earlier run
+        builder_point(r, SIZES[name])
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    results["measured_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if not (args.skip_build and args.skip_search):  # both skipped: only re-prints (and re-derives)
+        results["measured_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     if "build" in results:
         b = results["build"]
