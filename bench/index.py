@@ -207,7 +207,7 @@ def main() -> None:
     p.add_argument("--only", choices=list(SIZES), nargs="*", help="measure only these sizes")
     p.add_argument("--skip-build", action="store_true", help="skip the build-throughput part")
     p.add_argument("--skip-search", action="store_true", help="skip the search part")
-    p.add_argument("--runs", type=int, default=1, help="runs of the small simulated map (default 1)")
+    p.add_argument("--runs", type=int, default=3, help="runs of the small simulated map (default 3, ~150 submaps)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--queries", type=int, default=1000)
