@@ -64,6 +64,15 @@ def worker(variant: str, reps: int) -> dict:
             for i in range(reps):
                 net(torch.from_numpy(data[i % 16][None]), timings=stages)
         result.update(b1=b1, b16=b16, stages={k: v * 1000 / reps for k, v in stages.items()})
+    elif variant == "workers2":  # the same batches, chunks spread over two 1-thread workers
+        par = Encoder(net, workers=2)
+        par.encode(data[:4])
+        b16 = []
+        for _ in range(max(3, reps // 8)):
+            t = time.perf_counter()
+            par.encode(data)
+            b16.append((time.perf_counter() - t) * 1000 / 16)
+        result.update(b16=b16, max_abs_diff_vs_sequential=float(np.abs(par.encode(data) - enc.encode(data)).max()))
     else:
         with torch.inference_mode():
             x = torch.from_numpy(data[:1])
@@ -98,6 +107,7 @@ def main() -> None:
         return
     reps = 10 if args.quick else args.reps
     fast = run_variant("factorised", reps)
+    par = run_variant("workers2", reps)  # a fresh process each: no OpenMP state carried over
     ref = run_variant("reference", 3)
     p = lambda xs, q: float(np.percentile(xs, q))  # noqa: E731
     res = {
@@ -109,6 +119,9 @@ def main() -> None:
         "reference_peak_rss_mb": ref["peak_rss_mb"], "torch_threads": fast["threads"],
         "reference_max_abs_diff": ref["max_abs_diff_vs_factorised"],
         "stages_ms_b1": fast["stages"], "reps": reps,
+        "ms_per_scan_b16_workers2": p(par["b16"], 50), "ms_per_scan_b16_workers2_p90": p(par["b16"], 90),
+        "workers2_speedup_b16": p(fast["b16"], 50) / p(par["b16"], 50),
+        "workers2_max_abs_diff": par["max_abs_diff_vs_sequential"],
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=2) + "\n")
@@ -116,9 +129,13 @@ def main() -> None:
     print(f"{'variant':<14}{'b1 p50 ms':>11}{'b1 p90 ms':>11}{'b16 p50 ms/scan':>17}{'b16 p90':>9}{'peak RSS MB':>13}")
     print(f"{'factorised':<14}{res['ms_per_scan_b1']:>11.1f}{res['ms_per_scan_b1_p90']:>11.1f}"
           f"{res['ms_per_scan_b16']:>17.1f}{res['ms_per_scan_b16_p90']:>9.1f}{res['peak_rss_mb']:>13.0f}")
+    print(f"{'2 workers':<14}{'-':>11}{'-':>11}{res['ms_per_scan_b16_workers2']:>17.1f}"
+          f"{res['ms_per_scan_b16_workers2_p90']:>9.1f}{'-':>13}")
     print(f"{'materialised':<14}{res['reference_ms_per_scan_b1']:>11.1f}{res['reference_ms_per_scan_b1_p90']:>11.1f}"
           f"{'-':>17}{'-':>9}{res['reference_peak_rss_mb']:>13.0f}")
     print(f"speed-up {res['speedup_vs_reference']:.1f}x, outputs agree to {res['reference_max_abs_diff']:.1e}")
+    print(f"2 workers x 1 thread vs 1 call x {res['torch_threads']} threads at batch 16: "
+          f"{res['workers2_speedup_b16']:.2f}x, outputs agree to {res['workers2_max_abs_diff']:.1e}")
     print("where the time goes at batch 1 (ms): " +
           ", ".join(f"{k} {v:.1f}" for k, v in res["stages_ms_b1"].items()))
     print(f"wrote {RESULTS.relative_to(ROOT)}")

@@ -33,44 +33,55 @@ NPROBE_SWEEP = (4, 8, 16, 32)
 
 
 def bench_build(runs: int, batch_size: int, workers: int) -> dict:
-    """Build an index of the small simulated map with the default encoder; compare with the encoder alone."""
+    """Build an index of the small simulated map; compare with the encoder alone on the same clouds.
+
+    Two encoder set-ups in one run, as `rpr-index build --encode-workers` offers them: one call
+    with torch's threads (1), and each batch's chunks spread over one-thread workers (the
+    default, one per usable core). The headline figures are the default's.
+    """
     from index.build import build_index, load_cloud
     from index.sources import read_map
     from model.data.synth import synthesize
-    from model.encoder import Encoder
+    from model.encoder import Encoder, default_workers
     from model.preprocess import PrepareConfig
 
-    encoder = Encoder.from_pretrained(weights=None)
+    setups = sorted({1, default_workers()}, reverse=True)  # the default first
+    out: dict = {"setups": {}}
     with tempfile.TemporaryDirectory() as tmp:
         synthesize(Path(tmp) / "map", size="small", runs=runs, seed=0)
         _, items = read_map(Path(tmp) / "map")
         clouds = np.stack([load_cloud(it, PrepareConfig()) for it in items])
-        encoder.encode(clouds[:2])  # warm-up: the first forward pass pays one-off allocation costs
+        for n_workers in setups:
+            encoder = Encoder.from_pretrained(weights=None, workers=n_workers)
+            encoder.encode(clouds[:4])  # warm-up: the first forward pass pays one-off allocation costs
 
-        def encoder_alone() -> float:
-            """The encoder's own batch throughput on the same, already prepared clouds."""
-            t = time.perf_counter()
-            for start in range(0, len(clouds), batch_size):
-                encoder.encode(clouds[start:start + batch_size])
-            return len(clouds) / (time.perf_counter() - t)
+            def encoder_alone(enc=encoder) -> float:
+                """The encoder's own batch throughput on the same, already prepared clouds."""
+                t = time.perf_counter()
+                for start in range(0, len(clouds), batch_size):
+                    enc.encode(clouds[start:start + batch_size])
+                return len(clouds) / (time.perf_counter() - t)
 
-        # alone, build, alone: the machine is shared, so bracket the build by two references
-        before = encoder_alone()
-        summary = build_index(Path(tmp) / "map", Path(tmp) / "idx", encoder, batch_size=batch_size,
-                              workers=workers, progress=True)
-        after = encoder_alone()
-    alone = (before + after) / 2
-    return {
-        "submaps": summary["count"], "batch_size": batch_size, "workers": workers,
-        # end to end: listing the map, reading, preprocessing, encoding, FAISS, SQLite, swap-in
-        "build_submaps_per_s": round(summary["count"] / summary["total_s"], 3),
-        "pipeline_submaps_per_s": summary["submaps_per_s"], "build_total_s": summary["total_s"],
-        "encoder_alone_submaps_per_s": round(alone, 3),
-        "encoder_alone_before_after": [round(before, 3), round(after, 3)],
-        "build_vs_encoder": round(summary["count"] / summary["total_s"] / alone, 3),
-        "encoder_busy_during_build": summary["encoder_busy"],
-        "load_average_1m": round(os.getloadavg()[0], 2),
-    }
+            # alone, build, alone: the machine is shared, so bracket the build by two references
+            before = encoder_alone()
+            summary = build_index(Path(tmp) / "map", Path(tmp) / f"idx{n_workers}", encoder,
+                                  batch_size=batch_size, workers=workers, progress=True)
+            after = encoder_alone()
+            alone = (before + after) / 2
+            out["setups"][str(n_workers)] = {
+                "encode_workers": n_workers,
+                # end to end: listing the map, reading, preprocessing, encoding, FAISS, SQLite, swap-in
+                "build_submaps_per_s": round(summary["count"] / summary["total_s"], 3),
+                "pipeline_submaps_per_s": summary["submaps_per_s"], "build_total_s": summary["total_s"],
+                "encoder_alone_submaps_per_s": round(alone, 3),
+                "encoder_alone_before_after": [round(before, 3), round(after, 3)],
+                "build_vs_encoder": round(summary["count"] / summary["total_s"] / alone, 3),
+                "encoder_busy_during_build": summary["encoder_busy"],
+            }
+    head = out["setups"][str(setups[0])]
+    out.update(submaps=len(items), batch_size=batch_size, workers=workers, **head,
+               load_average_1m=round(os.getloadavg()[0], 2))
+    return out
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -238,8 +249,10 @@ def main() -> None:
     RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     if "build" in results:
         b = results["build"]
-        print(f"build: {b['submaps']} submaps at {b['build_submaps_per_s']} submaps/s end to end; encoder alone "
-              f"{b['encoder_alone_submaps_per_s']}/s (ratio {b['build_vs_encoder']}, target >= 0.8)")
+        for setup in b.get("setups", {"": b}).values():
+            print(f"build ({setup.get('encode_workers', 1)} encode workers): {b['submaps']} submaps at "
+                  f"{setup['build_submaps_per_s']} submaps/s end to end; encoder alone "
+                  f"{setup['encoder_alone_submaps_per_s']}/s (ratio {setup['build_vs_encoder']}, target >= 0.8)")
     print(f"{'size':>6} {'flat p50':>9} {'flat p99':>9} | {'hnsw p50':>9} {'hnsw p99':>9} {'recall@1':>9} "
           f"{'build s':>8} | {'ivf p50':>8} {'ivf p99':>8} {'recall@1':>9} {'build s':>8}")
     for name, r in results["sizes"].items():

@@ -45,6 +45,9 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--weights", default=None, help="encoder checkpoint (.pt); default: packaged weights")
         sp.add_argument("--batch-size", type=int, default=16, help="clouds per encoder call (default 16)")
         sp.add_argument("--workers", type=int, default=2, help="reader/preprocess threads (default 2)")
+        sp.add_argument("--encode-workers", type=int, default=None, metavar="N",
+                        help="threads encoding chunks of each batch side by side, one torch thread "
+                             "each (default: the usable cores, at most 8; 1: one call using torch's threads)")
         sp.add_argument("--format", choices=SCAN_FORMATS, default=None, help="scan format of a poses.csv folder")
         sp.add_argument("--no-resume", action="store_true", help="ignore partial results of an interrupted run")
         sp.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -124,10 +127,24 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _encoder_for_building(args):
+    """The encoder, spreading each batch over ``--encode-workers`` one-thread workers."""
+    from model.encoder import default_workers
+    from model.errors import ConfigError
+
+    workers = default_workers() if args.encode_workers is None else args.encode_workers
+    if workers < 1:
+        raise ConfigError(f"--encode-workers must be at least 1, found {workers}")
+    encoder = load_encoder(args.weights)
+    if hasattr(encoder, "workers"):
+        encoder.workers = workers
+    return encoder
+
+
 def _build(args) -> int:
     from index.build import build_index
 
-    encoder = load_encoder(args.weights)
+    encoder = _encoder_for_building(args)
     s = build_index(args.map_dir, args.out, encoder, kind=args.kind, batch_size=args.batch_size,
                     workers=args.workers, progress=not args.no_progress, fmt=args.format,
                     resume=not args.no_resume)
@@ -141,7 +158,7 @@ def _build(args) -> int:
 def _add(args) -> int:
     from index.build import add_to_index
 
-    encoder = load_encoder(args.weights)
+    encoder = _encoder_for_building(args)
     s = add_to_index(args.index_dir, args.more_dir, encoder, batch_size=args.batch_size, workers=args.workers,
                      progress=not args.no_progress, fmt=args.format, resume=not args.no_resume)
     print(f"added {s['added']} submaps (ids {s['ids'][0]}-{s['ids'][1]}), skipped {s['skipped']} already present; "

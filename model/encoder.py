@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +25,19 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "rpr-checkpoint/1"
 SEEDED_INIT = 0  # the seed of the untrained network used when no weights exist
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def default_workers(cap: int = 8) -> int:
+    """One single-threaded encoder worker per usable core, at most ``cap`` (~0.3 GB each at peak)."""
+    return max(1, min(usable_cores(), cap))
 
 
 def set_encoder_threads(n: int) -> None:
@@ -89,17 +105,27 @@ class Encoder:
         source: where the weights came from (a path, or ``"seeded-init"``), for logs and manifests.
         chunk: clouds per forward pass; small chunks keep the gathered neighbour features in
             cache and are faster per cloud on a CPU than one large batch.
+        workers: threads encoding chunks of one ``encode`` call side by side, each with one torch
+            thread (see :func:`set_encoder_threads`); 1 encodes in the calling thread with its
+            torch threads. On 2 cores two 1-thread workers encode ~1.4 times as many clouds per
+            second as one 2-thread call (bench/encoder.py). Leave it at 1 where the caller
+            already runs encoders side by side (the service's workers).
     """
 
     spec: DescriptorSpec = DESCRIPTOR_SPEC
 
-    def __init__(self, model: RPRNet, source: str = "seeded-init", chunk: int = 2):
+    def __init__(self, model: RPRNet, source: str = "seeded-init", chunk: int = 2, workers: int = 1):
         if model.config.out_dim != self.spec.dim:
             raise CheckpointError(f"network out_dim {model.config.out_dim} does not match the descriptor "
                                   f"spec's dimension {self.spec.dim}")
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, found {workers}")
         self.model = model.eval()
         self.source = source
         self.chunk = max(1, chunk)
+        self.workers = workers
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
         self.weights_digest = state_digest(model.state_dict())
 
     @property
@@ -156,14 +182,29 @@ class Encoder:
             clouds = np.stack(clouds) if clouds else np.zeros((0, self.n_points, 3))
         clouds = self._check(clouds)
         out = np.zeros((len(clouds), self.spec.dim), dtype=np.float32)
-        # sequential on purpose: computing the next chunk's neighbourhoods in a helper thread
-        # while the network runs was measured 25% slower per cloud (both fight for 2 cores)
-        with torch.inference_mode():
-            for start in range(0, len(clouds), self.chunk):
-                part = clouds[start:start + self.chunk]
-                geometry = self.model.geometry(part)
-                out[start:start + len(part)] = self.model(torch.from_numpy(part), geometry).numpy()
+        starts = range(0, len(clouds), self.chunk)
+        if self.workers > 1 and len(clouds) > self.chunk:
+            parts = self._worker_pool().map(lambda s: self._encode_chunk(clouds[s:s + self.chunk]), starts)
+            for start, part in zip(starts, parts, strict=True):
+                out[start:start + len(part)] = part
+            return out
+        # within one thread, sequential on purpose: computing the next chunk's neighbourhoods in
+        # a helper thread while the network runs was measured 25% slower per cloud
+        for start in starts:
+            part = clouds[start:start + self.chunk]
+            out[start:start + len(part)] = self._encode_chunk(part)
         return out
+
+    def _encode_chunk(self, part: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():  # thread-local: entered in whichever thread runs the chunk
+            return self.model(torch.from_numpy(part), self.model.geometry(part)).numpy()
+
+    def _worker_pool(self) -> ThreadPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="rpr-encoder",
+                                                initializer=set_encoder_threads, initargs=(1,))
+            return self._pool
 
     def encode_one(self, cloud: np.ndarray) -> np.ndarray:
         """Descriptor of one prepared (4096, 3) cloud."""

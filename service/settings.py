@@ -57,14 +57,12 @@ def _read_file(path: Path) -> dict[str, Any]:
 def default_encode_workers() -> int:
     """One single-threaded encoder worker per usable core, at most 8 (each holds ~0.3 GB at peak).
 
-    Measured on 2 cores (bench/load.py --configs): two 1-thread workers serve more requests per
-    second under load than one 2-thread worker, which is faster only for a lone request.
+    Measured on 2 cores (bench/load.py): two 1-thread workers serve more requests per second
+    under load than one 2-thread worker, which is faster only for a lone request.
     """
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, 8))
+    from model.encoder import default_workers
+
+    return default_workers()
 
 
 class ServiceSettings(BaseSettings):

@@ -100,7 +100,11 @@ def test_real_encoder_round_trip(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cli, "load_encoder", lambda weights: encoder)
     clouds = write_submap_map(tmp_path / "map", runs=1, per_run=4, seed=3)
     idx = tmp_path / "idx"
-    assert _run(capsys, "build", tmp_path / "map", "--out", idx, "--no-progress", "--batch-size", "2")[0] == 0
+    assert _run(capsys, "build", tmp_path / "map", "--out", idx, "--no-progress", "--batch-size", "4",
+                "--encode-workers", "2")[0] == 0
+    assert encoder.workers == 2
+    code, _, err = _run(capsys, "build", tmp_path / "map", "--out", idx, "--encode-workers", "0")
+    assert code == 8 and "--encode-workers must be at least 1" in err
     rng = np.random.default_rng(8)
     for n, key in enumerate(clouds):
         np.save(tmp_path / "q.npy", clouds[key] @ random_rotation(rng).T)

@@ -86,3 +86,16 @@ def test_batch_equals_single():
     batch = enc.encode(clouds)
     singles = np.stack([enc.encode_one(c) for c in clouds])
     np.testing.assert_allclose(batch, singles, atol=1e-6)
+
+
+def test_parallel_workers_give_the_sequential_descriptors():
+    import threading
+
+    enc = Encoder.from_config(SMALL, seed=0)
+    par = Encoder(enc.model, workers=2)
+    clouds = np.stack([cloud(i) for i in range(5)])  # an odd count: the last chunk is short
+    np.testing.assert_allclose(par.encode(clouds), enc.encode(clouds), atol=1e-6)
+    assert any(t.name.startswith("rpr-encoder") for t in threading.enumerate())  # it did fan out
+    np.testing.assert_allclose(par.encode(clouds[:1]), enc.encode(clouds[:1]), atol=1e-6)
+    with pytest.raises(ValueError, match="at least 1"):
+        Encoder(enc.model, workers=0)
