@@ -42,10 +42,13 @@ def build_method(name: str, weights: str | None, tag: str | None = None):
 
     key = f"{name}-{tag}" if tag else name
     if name == "rprnet":
-        from model.encoder import Encoder
+        from model.encoder import Encoder, default_workers
 
-        # "seeded" names the untrained network, the reference a trained one must beat
-        enc = Encoder.from_config(seed=0) if weights == "seeded" else Encoder.from_pretrained(weights=weights)
+        # "seeded" names the untrained network, the reference a trained one must beat; the
+        # evaluation's batches are spread over one-thread workers (same descriptors, faster)
+        workers = default_workers()
+        enc = (Encoder.from_config(seed=0, workers=workers) if weights == "seeded"
+               else Encoder.from_pretrained(weights=weights, workers=workers))
         return Method(key, enc.encode, info={"weights": getattr(enc, "source", weights),
                                              "weights_digest": enc.weights_digest})
     if name == "pointnetvlad":
