@@ -19,6 +19,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check model index service tests bench
+	$(BIN)/mypy
 
 demo: $(STAMP)
 	$(BIN)/python -m service.demo

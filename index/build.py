@@ -43,7 +43,9 @@ class EncoderLike(Protocol):
 
     spec: DescriptorSpec
     weights_digest: str
-    config: dict
+
+    @property
+    def config(self) -> dict: ...
 
     def encode(self, clouds: np.ndarray) -> np.ndarray: ...
 

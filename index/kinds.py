@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Any
 
 import faiss
 import numpy as np
@@ -16,6 +17,10 @@ import numpy as np
 from model.errors import ConfigError
 
 log = logging.getLogger(__name__)
+
+# FAISS' SWIG classes carry their attributes (hnsw, nprobe, id_map, ...) dynamically, so the
+# index objects handled here are typed loosely; downcast_index gives each its concrete class.
+FaissIndex = Any
 
 KINDS = ("flat", "hnsw", "ivf")
 # Exact search costs ~8 ms per query at 100k and ~112 ms at 1M on our CPUs
@@ -104,6 +109,7 @@ def make_index(kind: str, dim: int, train: np.ndarray | None = None,
     """
     if count is None:
         count = len(train) if train is not None else 0
+    inner: FaissIndex
     if kind == "flat":
         inner = faiss.IndexFlatIP(dim)
         params: dict = {}
@@ -127,21 +133,21 @@ def make_index(kind: str, dim: int, train: np.ndarray | None = None,
     return faiss.IndexIDMap2(inner), params
 
 
-def apply_search_params(index: faiss.Index, kind: str, params: dict) -> None:
+def apply_search_params(index: FaissIndex, kind: str, params: dict) -> None:
     """Re-apply search-time parameters after reading an index from disk."""
-    inner = faiss.downcast_index(index.index) if hasattr(index, "index") else index
+    inner: FaissIndex = faiss.downcast_index(index.index) if hasattr(index, "index") else index
     if kind == "hnsw" and "efSearch" in params:
         inner.hnsw.efSearch = int(params["efSearch"])
     elif kind == "ivf" and "nprobe" in params:
         inner.nprobe = int(params["nprobe"])
 
 
-def stored_ids(index: faiss.Index) -> np.ndarray:
+def stored_ids(index: FaissIndex) -> np.ndarray:
     """The submap ids held by an ``IndexIDMap2``, in storage order."""
     return faiss.vector_to_array(index.id_map).astype(np.int64)
 
 
-def stored_vectors(index: faiss.Index) -> np.ndarray:
+def stored_vectors(index: FaissIndex) -> np.ndarray:
     """All descriptors held by an ``IndexIDMap2`` over flat or HNSW storage, in storage order."""
     n = index.ntotal
     if n == 0:

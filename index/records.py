@@ -58,11 +58,11 @@ def quaternion_from_matrix(rotation: np.ndarray) -> tuple[float, float, float, f
     else:
         s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
         q = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    if q[0] < 0:
-        q = -q
-    return tuple(float(v) for v in q)
+    unit = np.array(q) / np.linalg.norm(q)
+    if unit[0] < 0:
+        unit = -unit
+    qw, qx, qy, qz = (float(v) for v in unit)
+    return qw, qx, qy, qz
 
 
 def yaw_from_quaternion(qw: float, qx: float, qy: float, qz: float) -> float:

@@ -419,13 +419,14 @@ def _add_routes(app: FastAPI, rt: Runtime) -> None:
 
     if s.admin_key is None:
         return  # without a configured key the admin route does not exist
+    admin_key = s.admin_key
 
     @app.post("/admin/reload", response_model=Reloaded, responses=_ERRORS,
               summary="Swap in a rebuilt index (requests in flight finish on the old one)")
     async def reload(x_api_key: str | None = Header(None),
                      index_dir: str | None = Query(None, description="default: the configured folder")
                      ) -> Reloaded:
-        expected = s.admin_key.get_secret_value().encode()
+        expected = admin_key.get_secret_value().encode()
         if x_api_key is None or not hmac.compare_digest(x_api_key.encode(), expected):
             raise UnauthorizedError("a valid X-API-Key header is required for /admin/reload")
         ready_parts()

@@ -149,7 +149,7 @@ def load_settings(settings_file: str | Path | None = None, **overrides: Any) -> 
         _SETTINGS_FILE.reset(token)
 
 
-def _describe(error: dict) -> str:
+def _describe(error: Any) -> str:  # pydantic's ErrorDetails, a TypedDict
     where = ".".join(map(str, error["loc"])) or "settings"
     if where == "admin_key":  # never echo a secret into logs
         return f"{where}: {error['msg']}"
