@@ -1,10 +1,12 @@
-"""Checking an index directory end to end: checksums, readability, counts, ids, encoder fit."""
+"""Checking an index directory end to end: checksums, readability, counts, ids, encoder fit,
+and for approximate kinds the recall of its own search against exact search on its own data."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import faiss
+import numpy as np
 
 from index import kinds
 from index.manifest import check_compatible, read_manifest, verify_checksums
@@ -51,6 +53,12 @@ def verify_index(index_dir: str | Path, encoder=None) -> list[tuple[str, bool, s
         checks.append(("ids", not only_f and not only_s,
                        f"{len(faiss_ids)} ids agree" if not only_f and not only_s else
                        f"only in FAISS: {only_f[:10]}, only in SQLite: {only_s[:10]}"))
+        if manifest["kind"] != "flat" and index.ntotal and isinstance(index, faiss.IndexIDMap2):
+            kinds.apply_search_params(index, manifest["kind"], manifest.get("params", {}))
+            recall, n = approximate_recall(index)
+            checks.append(("recall", recall >= MIN_RECALL,
+                           f"{manifest['kind']} recall@1 {recall:.3f} against exact search on {n} re-visits "
+                           f"of stored descriptors (at least {MIN_RECALL} expected)"))
     finally:
         meta.close()
     if encoder is not None:
@@ -60,3 +68,28 @@ def verify_index(index_dir: str | Path, encoder=None) -> list[tuple[str, bool, s
         except RprError as e:
             checks.append(("encoder", False, str(e)))
     return checks
+
+
+MIN_RECALL = 0.99  # the index issue's target for approximate search
+
+
+def approximate_recall(index, queries: int = 1000, noise: float = 0.2, seed: int = 0) -> tuple[float, int]:
+    """Recall@1 of ``index`` (an ``IndexIDMap2``) against exact search, on its own descriptors.
+
+    Queries are stored descriptors a step of norm ~``noise`` away (0.2: a re-visit of a mapped
+    place, on this map's real descriptor distribution rather than on benchmark vectors); a
+    query counts as found when the index's best score is within 1e-5 of the exact best.
+
+    Returns:
+        (recall, number of queries).
+    """
+    vectors = kinds.stored_vectors(index)
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(len(vectors), min(queries, len(vectors)), replace=False)
+    q = vectors[rows] + rng.normal(0, noise / np.sqrt(vectors.shape[1]), (len(rows), vectors.shape[1]))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    best = np.full(len(q), -np.inf, np.float32)
+    for start in range(0, len(vectors), 100_000):  # exact scores in slices: bounded memory
+        best = np.maximum(best, (q @ vectors[start:start + 100_000].T).max(axis=1))
+    scores, _ = index.search(q, 1)
+    return float(np.mean(scores[:, 0] >= best - 1e-5)), len(q)

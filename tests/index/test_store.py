@@ -213,3 +213,36 @@ def test_a_kind_asked_for_by_name_is_kept_as_the_index_grows(tmp_path, encoder, 
     build_index(tmp_path / "a", tmp_path / "idx", encoder, kind="flat", progress=False)
     assert add_to_index(tmp_path / "idx", tmp_path / "b", encoder, progress=False)["kind"] == "flat"
     assert _consistent(tmp_path / "idx").manifest["kind_requested"] == "flat"
+
+
+def test_verify_measures_the_recall_of_approximate_kinds_on_their_own_data(tmp_path, monkeypatch):
+    from index import kinds
+    from index.records import SubmapRecord
+    from index.store import write_index_dir
+    from index.verify import approximate_recall
+    from model.spec import DESCRIPTOR_SPEC
+
+    rng = np.random.default_rng(0)
+    vectors = rng.standard_normal((4000, 256)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    ids = np.arange(len(vectors), dtype=np.int64)
+    records = [SubmapRecord(int(i), f"s{i}.bin", "r", int(i), float(i), 0.0, 0.0, None, None, None, None, None)
+               for i in ids]
+
+    def write(name, nprobe):
+        monkeypatch.setattr(kinds, "ivf_nlist", lambda n: 16)  # big cells: small assignment margins
+        monkeypatch.setattr(kinds, "IVF_NPROBE", nprobe)
+        index, params = kinds.make_index("ivf", 256, train=vectors)
+        index.add_with_ids(vectors, ids)
+        write_index_dir(tmp_path / name, index, records, spec=DESCRIPTOR_SPEC, encoder_config={},
+                        weights_digest="0" * 64, kind="ivf", params=params, next_id=len(ids),
+                        sources=[], preprocess={})
+        return {n: (ok, d) for n, ok, d in verify_index(tmp_path / name)}
+
+    good = write("good", nprobe=16)  # every cell: exact
+    assert good["recall"][0] and "recall@1 1.000" in good["recall"][1]
+    poor = write("poor", nprobe=1)  # one cell of 16 probed: re-visits across a border are missed (~0.85)
+    assert not poor["recall"][0] and "at least 0.99 expected" in poor["recall"][1]
+    flat, _ = kinds.make_index("flat", 256)
+    flat.add_with_ids(vectors, ids)
+    assert approximate_recall(flat, queries=200) == (1.0, 200)  # exact search finds every one
