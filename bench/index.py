@@ -227,8 +227,9 @@ def main() -> None:
 
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     results.setdefault("sizes", {})
-    results["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(),
-                          "faiss": __import__("faiss").__version__}
+    if not (args.skip_build and args.skip_search):  # a re-print keeps the measuring machine's record
+        results["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(),
+                              "faiss": __import__("faiss").__version__}
     if not args.skip_build:
         build = bench_build(args.runs, args.batch_size, args.workers)
         results["build"] = build

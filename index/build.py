@@ -141,6 +141,9 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
             index.add_with_ids(all_vectors, all_ids)
         elif len(fresh):
             index.add_with_ids(descriptors, ids)
+        if kind == "hnsw":  # also a kind named by the user: search as a fresh build of this size would
+            params = kinds.grown_hnsw_params(params, len(records) + len(fresh))
+            kinds.apply_search_params(index, kind, params)
         records += [_record(int(i), it) for i, it in zip(ids, fresh, strict=True)]
         new_manifest = _commit(index_dir, index, records, encoder=encoder, kind=kind,
                                params=params, next_id=next_id + len(fresh),

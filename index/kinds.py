@@ -66,16 +66,32 @@ def choose_kind(kind: str, count: int) -> tuple[str, str]:
     return kind, f"requested: {kind}"
 
 
+# An automatic IVF map goes back to flat only below this share of AUTO_FLAT_LIMIT.
+SHRINK_BACK = 0.8
+
+
+def grown_hnsw_params(params: dict, count: int) -> dict:
+    """HNSW search parameters for a map grown to ``count``: efSearch never below the builder's.
+
+    efSearch is a search-time knob, so an index built small and grown by ``add`` can be given
+    what a fresh build of its new size would get (64 is recall 0.72 at 1M, 512 is 0.997).
+    """
+    return {**params, "efSearch": max(int(params.get("efSearch", 0)), hnsw_params(count)["efSearch"])}
+
+
 def kind_for_new_size(requested: str | None, kind: str, params: dict, count: int) -> tuple[str, str] | None:
     """The kind an index should be rebuilt as once it holds ``count`` descriptors, or None to keep it.
 
-    Only an index whose kind was chosen automatically (``requested == "auto"``) changes: across
-    AUTO_FLAT_LIMIT it switches between flat and IVF, and an IVF index that has grown to twice
-    the cells it was trained for is re-trained, since its cells (and its search time) grow with it.
+    Only an index whose kind was chosen automatically (``requested == "auto"``) changes: above
+    AUTO_FLAT_LIMIT it switches from flat to IVF, and back below SHRINK_BACK of it; an IVF index
+    that has grown to twice the cells it was trained for (about 4 times the submaps) is
+    re-trained, since its cells (and its search time) grow with it.
     """
     if requested != "auto":
         return None
     wanted, reason = choose_kind("auto", count)
+    if kind == "ivf" and wanted == "flat" and count >= AUTO_FLAT_LIMIT * SHRINK_BACK:
+        return None  # hysteresis: a map hovering around the limit does not flip on every edit
     if wanted != kind:
         return wanted, f"{reason} (was {kind})"
     if kind == "ivf" and ivf_nlist(count) >= 2 * int(params.get("nlist", 0)):

@@ -73,23 +73,31 @@ def verify_index(index_dir: str | Path, encoder=None) -> list[tuple[str, bool, s
 MIN_RECALL = 0.99  # the index issue's target for approximate search
 
 
-def approximate_recall(index, queries: int = 1000, noise: float = 0.2, seed: int = 0) -> tuple[float, int]:
+def approximate_recall(index, queries: int = 1000, noise: float = 0.2, seed: int = 0,
+                       block: int = 20_000) -> tuple[float, int]:
     """Recall@1 of ``index`` (an ``IndexIDMap2``) against exact search, on its own descriptors.
 
     Queries are stored descriptors a step of norm ~``noise`` away (0.2: a re-visit of a mapped
     place, on this map's real descriptor distribution rather than on benchmark vectors); a
-    query counts as found when the index's best score is within 1e-5 of the exact best.
+    query counts as found when the index's best score is within 1e-5 of the exact best. The
+    stored descriptors are read and scored ``block`` at a time, so a 1M map costs tens of MB
+    more than the index itself, not another copy of it.
 
     Returns:
         (recall, number of queries).
     """
-    vectors = kinds.stored_vectors(index)
+    inner = faiss.downcast_index(index.index)
+    if isinstance(inner, faiss.IndexIVF):
+        inner.make_direct_map()  # on this in-memory copy only: verify never writes the index
+    n, d = inner.ntotal, inner.d
     rng = np.random.default_rng(seed)
-    rows = rng.choice(len(vectors), min(queries, len(vectors)), replace=False)
-    q = vectors[rows] + rng.normal(0, noise / np.sqrt(vectors.shape[1]), (len(rows), vectors.shape[1]))
+    rows = np.sort(rng.choice(n, min(queries, n), replace=False))
+    picked = np.stack([inner.reconstruct(int(r)) for r in rows])
+    q = picked + rng.normal(0, noise / np.sqrt(d), picked.shape)
     q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
     best = np.full(len(q), -np.inf, np.float32)
-    for start in range(0, len(vectors), 100_000):  # exact scores in slices: bounded memory
-        best = np.maximum(best, (q @ vectors[start:start + 100_000].T).max(axis=1))
+    for start in range(0, n, block):
+        stored = inner.reconstruct_n(start, min(block, n - start))
+        best = np.maximum(best, (q @ stored.T).max(axis=1))
     scores, _ = index.search(q, 1)
     return float(np.mean(scores[:, 0] >= best - 1e-5)), len(q)

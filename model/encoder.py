@@ -10,6 +10,7 @@ import hashlib
 import logging
 import os
 import threading
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -25,6 +26,11 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "rpr-checkpoint/1"
 SEEDED_INIT = 0  # the seed of the untrained network used when no weights exist
+
+
+_LIVE: weakref.WeakSet[Encoder] = weakref.WeakSet()  # encoders whose pools a fork must forget
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=lambda: [enc._after_fork() for enc in list(_LIVE)])
 
 
 def usable_cores() -> int:
@@ -118,15 +124,41 @@ class Encoder:
         if model.config.out_dim != self.spec.dim:
             raise CheckpointError(f"network out_dim {model.config.out_dim} does not match the descriptor "
                                   f"spec's dimension {self.spec.dim}")
-        if workers < 1:
-            raise ValueError(f"workers must be at least 1, found {workers}")
         self.model = model.eval()
         self.source = source
         self.chunk = max(1, chunk)
-        self.workers = workers
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
+        self.workers = workers  # validated by the property
+        _LIVE.add(self)
         self.weights_digest = state_digest(model.state_dict())
+
+    @property
+    def workers(self) -> int:
+        """Threads that encode one call's chunks side by side (1: the calling thread only)."""
+        return self._workers
+
+    @workers.setter
+    def workers(self, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"workers must be at least 1, found {n}")
+        with self._pool_lock:
+            self._workers = int(n)
+            if self._pool is not None and self._pool._max_workers != self._workers:
+                self._pool.shutdown(wait=False)  # the next call makes one of the new size
+                self._pool = None
+
+    def close(self) -> None:
+        """Release the worker threads (a later ``encode`` starts them again)."""
+        with self._pool_lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+                self._pool = None
+
+    def _after_fork(self) -> None:
+        # a forked child inherits the pool object but none of its threads: start afresh
+        self._pool = None
+        self._pool_lock = threading.Lock()
 
     @property
     def config(self) -> dict:
@@ -202,6 +234,11 @@ class Encoder:
     def _worker_pool(self) -> ThreadPoolExecutor:
         with self._pool_lock:
             if self._pool is None:
+                # The workers' torch.set_num_threads(1) also lowers torch's process-wide default,
+                # which a thread adopts the first time it runs torch. Touch torch here first so
+                # the calling thread keeps its own count; threads that first run torch after
+                # this start with one thread.
+                torch.get_num_threads()
                 self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="rpr-encoder",
                                                 initializer=set_encoder_threads, initargs=(1,))
             return self._pool

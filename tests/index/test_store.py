@@ -180,6 +180,7 @@ def test_kind_for_new_size_rechooses_only_automatic_kinds():
     kind, reason = kind_for_new_size("auto", "flat", {}, 250_000)
     assert kind == "ivf" and "was flat" in reason
     assert kind_for_new_size("auto", "ivf", {"nlist": 1788, "nprobe": 16}, 150_000)[0] == "flat"
+    assert kind_for_new_size("auto", "ivf", {"nlist": 1788, "nprobe": 16}, 190_000) is None  # hysteresis
     assert kind_for_new_size("auto", "ivf", {"nlist": 2000, "nprobe": 16}, 300_000) is None
     kind, reason = kind_for_new_size("auto", "ivf", {"nlist": 2000, "nprobe": 16}, 1_000_000)
     assert kind == "ivf" and "4000 cells (was 2000)" in reason
@@ -200,7 +201,8 @@ def test_an_auto_index_switches_kind_when_add_and_remove_cross_the_limit(tmp_pat
     assert idx.kind == "ivf" and idx.manifest["kind_requested"] == "auto" and len(idx) == 13
     _, ids = idx.search(encoder.encode(list(first.values()) + list(more.values())), 1)
     assert ids[:, 0].tolist() == list(range(13))  # old and new submaps all found after the rebuild
-    assert remove_from_index(index_dir, [0, 1, 2, 3])["kind"] == "flat"
+    assert remove_from_index(index_dir, [0, 1])["kind"] == "ivf"  # 11: above 0.8 of the limit, kept
+    assert remove_from_index(index_dir, [2, 3, 4, 5])["kind"] == "flat"  # 7: back to exact
     assert _consistent(index_dir).kind == "flat"
 
 
@@ -246,3 +248,28 @@ def test_verify_measures_the_recall_of_approximate_kinds_on_their_own_data(tmp_p
     flat, _ = kinds.make_index("flat", 256)
     flat.add_with_ids(vectors, ids)
     assert approximate_recall(flat, queries=200) == (1.0, 200)  # exact search finds every one
+
+
+def test_a_named_hnsw_index_grown_by_add_searches_as_a_fresh_build_of_its_size(tmp_path, encoder, monkeypatch):
+    import faiss
+
+    from index import kinds
+
+    write_submap_map(tmp_path / "a", runs=1, per_run=8, seed=1)
+    write_submap_map(tmp_path / "b", runs=1, per_run=5, seed=2)
+    build_index(tmp_path / "a", tmp_path / "idx", encoder, kind="hnsw", progress=False)
+    assert MapIndex.open(tmp_path / "idx").manifest["params"]["efSearch"] == 64
+    monkeypatch.setattr(kinds, "AUTO_FLAT_LIMIT", 10)  # 13 submaps now count as a large map
+    add_to_index(tmp_path / "idx", tmp_path / "b", encoder, progress=False)
+    idx = _consistent(tmp_path / "idx")
+    assert idx.kind == "hnsw" and idx.manifest["params"]["efSearch"] == kinds.LARGE_MAP_EF_SEARCH
+    assert faiss.downcast_index(idx.faiss_index.index).hnsw.efSearch == kinds.LARGE_MAP_EF_SEARCH
+
+
+def test_verify_checks_recall_for_hnsw_and_skips_it_for_flat(tmp_path, small_map, encoder):
+    map_dir, _ = small_map
+    build_index(map_dir, tmp_path / "h", encoder, kind="hnsw", progress=False)
+    build_index(map_dir, tmp_path / "f", encoder, kind="flat", progress=False)
+    hnsw = {n: (ok, d) for n, ok, d in verify_index(tmp_path / "h")}
+    assert hnsw["recall"][0] and "hnsw recall@1 1.000" in hnsw["recall"][1]
+    assert "recall" not in {n for n, _, _ in verify_index(tmp_path / "f")}  # exact: nothing to measure

@@ -95,7 +95,54 @@ def test_parallel_workers_give_the_sequential_descriptors():
     par = Encoder(enc.model, workers=2)
     clouds = np.stack([cloud(i) for i in range(5)])  # an odd count: the last chunk is short
     np.testing.assert_allclose(par.encode(clouds), enc.encode(clouds), atol=1e-6)
-    assert any(t.name.startswith("rpr-encoder") for t in threading.enumerate())  # it did fan out
+    assert par._pool is not None and enc._pool is None  # this encoder did fan out, the other not
+    assert any(t.name.startswith("rpr-encoder") for t in threading.enumerate())
     np.testing.assert_allclose(par.encode(clouds[:1]), enc.encode(clouds[:1]), atol=1e-6)
     with pytest.raises(ValueError, match="at least 1"):
         Encoder(enc.model, workers=0)
+
+
+def test_workers_can_change_and_close_and_the_caller_keeps_its_threads():
+    import torch
+
+    enc = Encoder.from_config(SMALL, seed=0, workers=2)
+    clouds = np.stack([cloud(i) for i in range(4)])
+    before = torch.get_num_threads()
+    first = enc.encode(clouds)
+    assert torch.get_num_threads() == before  # the workers' one thread is theirs only
+    assert enc._pool._max_workers == 2
+    enc.workers = 3  # resized on the next call
+    np.testing.assert_allclose(enc.encode(clouds), first, atol=1e-6)
+    assert enc._pool._max_workers == 3
+    enc.close()
+    assert enc._pool is None
+    np.testing.assert_allclose(enc.encode(clouds), first, atol=1e-6)  # starts again
+    with pytest.raises(ValueError, match="at least 1"):
+        enc.workers = 0
+
+
+def test_a_forked_child_encodes_with_fresh_workers():
+    import subprocess
+    import sys
+
+    code = """
+import os, sys, numpy as np
+sys.path.insert(0, sys.argv[1])
+from model.encoder import Encoder
+enc = Encoder.from_config({"n_seeds": 256, "k": 16, "channels": 32}, seed=0, workers=2)
+import torch; torch.set_num_threads(1)  # a parent without an OpenMP team: fork-safe otherwise
+clouds = np.random.default_rng(0).normal(size=(4, 4096, 3)); clouds /= np.abs(clouds).max()
+clouds -= clouds.mean(axis=1, keepdims=True)
+parent = enc.encode(clouds)
+pid = os.fork()
+if pid == 0:
+    child = enc.encode(clouds)
+    os._exit(0 if np.allclose(child, parent, atol=1e-6) else 3)
+_, status = os.waitpid(pid, 0)
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+    from pathlib import Path
+
+    repo = str(Path(__file__).resolve().parents[2])
+    r = subprocess.run([sys.executable, "-c", code, repo], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
