@@ -19,7 +19,7 @@ services:
     environment:
       RPR_ADMIN_KEY: ${RPR_ADMIN_KEY:-}   # empty: the admin reload route is off
       RPR_LOG_LEVEL: ${RPR_LOG_LEVEL:-INFO}
-      # encoder workers default to the cores the container may use; set them to its CPU quota
+      # encoder workers default to the cores the container may use (affinity, capped by its CPU quota)
       RPR_ENCODE_WORKERS: ${RPR_ENCODE_WORKERS:-}
       RPR_TORCH_THREADS: ${RPR_TORCH_THREADS:-1}
     ports:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import os
 import threading
 import weakref
@@ -33,12 +34,34 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=lambda: [enc._after_fork() for enc in list(_LIVE)])
 
 
-def usable_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask, not the machine's count)."""
+def usable_cores(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int:
+    """The CPU cores this process may use: its affinity mask, capped by a cgroup CPU quota.
+
+    A container started with ``--cpus 2`` on a 64-core host sees 64 cores in its affinity mask
+    but may only use two; more workers than that would only fight over them.
+    """
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+        cores = os.cpu_count() or 1
+    quota = cpu_quota(cgroup_root)
+    return max(1, min(cores, math.ceil(quota))) if quota else cores
+
+
+def cpu_quota(cgroup_root: Path = Path("/sys/fs/cgroup")) -> float | None:
+    """The cgroup CPU quota in cores (v2 ``cpu.max``, or v1 ``cpu.cfs_quota_us``), None if unlimited."""
+    try:
+        v2 = cgroup_root / "cpu.max"
+        if v2.is_file():
+            quota, period = v2.read_text().split()[:2]
+            return None if quota == "max" else int(quota) / int(period)
+        v1 = cgroup_root / "cpu"
+        if (v1 / "cpu.cfs_quota_us").is_file():
+            quota_us = int((v1 / "cpu.cfs_quota_us").read_text())
+            return None if quota_us <= 0 else quota_us / int((v1 / "cpu.cfs_period_us").read_text())
+    except (OSError, ValueError, ZeroDivisionError):
+        pass  # unreadable or odd: no quota we can trust
+    return None
 
 
 def default_workers(cap: int = 8) -> int:

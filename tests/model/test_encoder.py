@@ -146,3 +146,23 @@ sys.exit(os.waitstatus_to_exitcode(status))
     repo = str(Path(__file__).resolve().parents[2])
     r = subprocess.run([sys.executable, "-c", code, repo], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_usable_cores_follows_a_cgroup_cpu_quota(tmp_path):
+    from model.encoder import cpu_quota, usable_cores
+
+    v2 = tmp_path / "v2"
+    v2.mkdir()
+    (v2 / "cpu.max").write_text("150000 100000\n")  # docker --cpus 1.5
+    assert cpu_quota(v2) == 1.5 and usable_cores(v2) == min(2, usable_cores(tmp_path / "none"))
+    (v2 / "cpu.max").write_text("max 100000\n")
+    assert cpu_quota(v2) is None
+    v1 = tmp_path / "v1"
+    (v1 / "cpu").mkdir(parents=True)
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("100000\n")
+    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert cpu_quota(v1) == 1.0 and usable_cores(v1) == 1
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")  # v1's "unlimited"
+    assert cpu_quota(v1) is None
+    (v2 / "cpu.max").write_text("garbage")
+    assert cpu_quota(v2) is None  # unreadable: no quota, not a crash
