@@ -203,7 +203,7 @@ class MicroBatcher:
             for job in batch:  # whatever went wrong, nobody waits forever
                 if not job.future.done():
                     job.future.set_exception(NotReadyError("the encoder call was aborted; retry"))
-            self._calls.discard(asyncio.current_task())  # before the permit: _limit counts calls
+            self._calls.discard(asyncio.current_task())  # before the permit: `busy` reads _calls
             self._free.release()
 
     async def _call(self, loop: asyncio.AbstractEventLoop, batch: list[_Job]) -> None:
