@@ -13,7 +13,11 @@ WORKDIR /app
 # CPU-only torch first, from PyTorch's CPU wheel index, so the project install does not pull CUDA.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 COPY pyproject.toml README.md ./
+# Only what serving needs: the default install has no simulator (rpr[sim]) and no training (rpr[train]).
 COPY model ./model
+COPY datasets ./datasets
+COPY sim ./sim
+COPY training ./training
 COPY index ./index
 COPY service ./service
 RUN pip install . && python -m service.cli --version

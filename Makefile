@@ -18,7 +18,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check model index service tests bench
+	$(BIN)/ruff check model datasets sim training index service tests bench
 	$(BIN)/mypy
 
 demo: $(STAMP)

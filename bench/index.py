@@ -41,9 +41,9 @@ def bench_build(runs: int, batch_size: int, workers: int) -> dict:
     """
     from index.build import build_index, load_cloud
     from index.sources import read_map
-    from model.data.synth import synthesize
     from model.encoder import Encoder, default_workers
     from model.preprocess import PrepareConfig
+    from sim.synth import synthesize
 
     setups = sorted({1, default_workers()}, reverse=True)  # the default first
     out: dict = {"setups": {}}

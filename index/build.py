@@ -24,13 +24,13 @@ from typing import Protocol
 
 import numpy as np
 
+from datasets.files import replace_dir, staging_dir
 from index import kinds
-from index.atomic import replace_dir, staging_dir
+from index.errors import IndexError_, IndexMismatchError
 from index.lock import writer_lock
 from index.records import SubmapRecord
 from index.sources import MapItem, read_map
 from index.store import MapIndex, write_index_dir
-from model.errors import IndexError_, IndexMismatchError
 from model.io import read_scan
 from model.preprocess import PrepareConfig, prepare
 from model.spec import DescriptorSpec

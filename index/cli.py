@@ -12,10 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-EXIT_CODES = {"dataset": 4, "index_mismatch": 5, "index_corrupt": 6, "index": 7, "config": 8, "checkpoint": 8,
-              "index_busy": 10}  # busy: another build/add/remove holds the folder; retry later
-EXIT_SCAN = 9  # every scan_* and point_count error
-EXIT_VERIFY_FAILED = 1
+from model.errors import EXIT_CHECK_FAILED, EXIT_HELP, EXIT_INTERRUPTED, EXIT_USAGE, exit_code
 
 MAP_HELP = """\
 MAP_DIR layouts:
@@ -36,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     from model.io import SCAN_FORMATS
 
     p = argparse.ArgumentParser(prog="rpr-index", description="Build and use RPR-Net map indexes.",
-                                epilog=MAP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+                                epilog=MAP_HELP + "\n\n" + EXIT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="store_true", help="print the package version and exit")
     p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     sub = p.add_subparsers(dest="command")
@@ -109,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not args.command:
         _parser().print_help()
-        return 2
+        return EXIT_USAGE
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("faiss.loader").setLevel(logging.WARNING)  # its CPU-feature probing is noise here
@@ -119,12 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         return _COMMANDS[args.command](args)
     except RprError as e:
         print(f"error [{e.code}]: {e}", file=sys.stderr)
-        code = e.code
-        return EXIT_SCAN if code.startswith("scan") or code in ("point_count", "unknown_format", "empty_scan") \
-            else EXIT_CODES.get(code, 3)
+        return exit_code(e)
     except KeyboardInterrupt:
         print("interrupted: the previous index is untouched; run the same command to resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 def _encoder_for_building(args):
@@ -229,7 +224,7 @@ def _verify(args) -> int:
         for name, passed, detail in checks:
             print(f"{'ok  ' if passed else 'FAIL'} {name:<10} {detail}")
         print("verified" if ok else "verification FAILED")
-    return 0 if ok else EXIT_VERIFY_FAILED
+    return 0 if ok else EXIT_CHECK_FAILED
 
 
 def _query(args) -> int:

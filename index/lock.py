@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from model.errors import IndexBusyError, IndexError_
+from index.errors import IndexBusyError, IndexError_
 
 
 def lock_path_for(index_dir: Path) -> Path:

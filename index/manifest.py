@@ -10,10 +10,9 @@ from __future__ import annotations
 import hashlib
 import json
 from datetime import UTC, datetime
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from model.errors import IndexCorruptError, IndexMismatchError
+from index.errors import IndexCorruptError, IndexMismatchError
 from model.spec import DescriptorSpec
 
 MANIFEST_FILE = "manifest.json"
@@ -21,12 +20,9 @@ FORMAT_VERSION = 1
 
 
 def package_version() -> str:
-    try:
-        return importlib_metadata.version("rpr")
-    except importlib_metadata.PackageNotFoundError:  # running from a checkout, not installed
-        import model
+    import model
 
-        return getattr(model, "__version__", "0+unknown")
+    return model.__version__
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

@@ -7,8 +7,8 @@ import threading
 from collections.abc import Iterable
 from pathlib import Path
 
+from index.errors import IndexCorruptError
 from index.records import FIELDS, SubmapRecord
-from model.errors import IndexCorruptError
 
 METADATA_FILE = "metadata.sqlite"
 

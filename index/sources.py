@@ -4,7 +4,7 @@ Three layouts are recognised, in this order:
 
 1. The PointNetVLAD submap layout: ``<map>/<run>/pointcloud_locations_20m.csv`` (columns
    timestamp, northing, easting[, heading]) next to ``<map>/<run>/pointcloud_20m/<ts>.bin``
-   (4096 x 3 float64, benchmark form), read by ``model.data.layout.read_runs``. Stored as
+   (4096 x 3 float64, benchmark form), read by ``datasets.layout.read_runs``. Stored as
    x = easting, y = northing, z = 0, yaw = heading (counter-clockwise from east), as the
    data layer's scan poses are.
 2. A plain folder of scans with ``poses.csv``: a header row, then one row per scan with
@@ -19,16 +19,16 @@ Three layouts are recognised, in this order:
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from datasets.errors import DatasetError
+from datasets.layout import read_runs
+from datasets.tables import number, read_rows
 from index.records import quaternion_from_matrix, quaternion_from_yaw, yaw_from_quaternion
-from model.data.layout import read_runs
-from model.errors import DatasetError
 from model.io import SCAN_FORMATS, format_from_suffix
 
 LOCATIONS_CSV = "pointcloud_locations_20m.csv"
@@ -115,7 +115,7 @@ def _read_submaps(map_dir: Path) -> list[MapItem]:
 
 def _read_poses_csv(map_dir: Path, fmt: str | None) -> list[MapItem]:
     csv_path = map_dir / POSES_CSV
-    rows = _csv_rows(csv_path, required=("x", "y", "z"))
+    rows = read_rows(csv_path, required=("x", "y", "z"))
     stems: dict[str, Path] | None = None
     items = []
     for line, row in rows:
@@ -134,28 +134,28 @@ def _read_poses_csv(map_dir: Path, fmt: str | None) -> list[MapItem]:
         if scan_fmt not in SCAN_FORMATS:
             raise DatasetError(f"{path}: cannot tell the scan format from the suffix; expected one of {', '.join(SCAN_FORMATS)}")
         if all(row.get(c) not in (None, "") for c in ("qw", "qx", "qy", "qz")):
-            q = np.array([_num(row, c, csv_path, line, float) for c in ("qw", "qx", "qy", "qz")])
+            q = np.array([number(csv_path, line, row, c, float) for c in ("qw", "qx", "qy", "qz")])
             if not 0.9 < np.linalg.norm(q) < 1.1:
                 raise DatasetError(f"{csv_path}:{line}: quaternion norm expected ~1, found {np.linalg.norm(q):.3f}")
             q = q / np.linalg.norm(q)
             qw, qx, qy, qz = (float(v) for v in q)
             yaw = yaw_from_quaternion(qw, qx, qy, qz)
         elif row.get("yaw") not in (None, ""):
-            yaw = _num(row, "yaw", csv_path, line, float)
+            yaw = number(csv_path, line, row, "yaw", float)
             qw, qx, qy, qz = quaternion_from_yaw(yaw)
         else:
             raise DatasetError(f"{csv_path}:{line}: expected a rotation as qw,qx,qy,qz or yaw, found neither")
-        ts = _num(row, "timestamp", csv_path, line, int) if row.get("timestamp") not in (None, "") else line - 2
+        ts = number(csv_path, line, row, "timestamp", int) if row.get("timestamp") not in (None, "") else line - 2
         items.append(MapItem(
             key=_rel(path, map_dir), path=path, fmt=scan_fmt, run=(row.get("run") or "").strip() or map_dir.name,
-            timestamp=ts, x=_num(row, "x", csv_path, line, float), y=_num(row, "y", csv_path, line, float),
-            z=_num(row, "z", csv_path, line, float), qw=qw, qx=qx, qy=qy, qz=qz, yaw=yaw,
+            timestamp=ts, x=number(csv_path, line, row, "x", float), y=number(csv_path, line, row, "y", float),
+            z=number(csv_path, line, row, "z", float), qw=qw, qx=qx, qy=qy, qz=qz, yaw=yaw,
         ))
     return sorted(items, key=lambda it: (it.run, it.timestamp, it.key))
 
 
 def _read_kitti(map_dir: Path) -> list[MapItem]:
-    from model.data.kitti import KittiSequence
+    from datasets.kitti import KittiSequence
 
     if (map_dir / "velodyne").is_dir():
         sequences = [map_dir]
@@ -179,28 +179,6 @@ def _read_kitti(map_dir: Path) -> list[MapItem]:
                 qw=qw, qx=qx, qy=qy, qz=qz, yaw=math.atan2(pose[1, 0], pose[0, 0]),
             ))
     return items
-
-
-def _csv_rows(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict]]:
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        header = [h.strip() for h in reader.fieldnames or []]
-        missing = [c for c in required if c not in header]
-        if missing:
-            raise DatasetError(f"{path}: expected columns {', '.join(required)}, missing {', '.join(missing)} (found {', '.join(header) or 'no header'})")
-        return [(i + 2, {(k or "").strip(): (v or "").strip() for k, v in row.items()})
-                for i, row in enumerate(reader)]
-
-
-def _num(row: dict, col: str, path: Path, line: int, kind: type):
-    text = row.get(col, "")
-    try:
-        value = kind(float(text)) if kind is int else kind(text)
-    except ValueError:
-        raise DatasetError(f"{path}:{line}: column {col!r} expected a number, found {text!r}") from None
-    if isinstance(value, float) and not math.isfinite(value):
-        raise DatasetError(f"{path}:{line}: column {col!r} expected a finite number, found {text!r}")
-    return value
 
 
 def _rel(path: Path, root: Path) -> str:

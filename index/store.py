@@ -2,7 +2,7 @@
 
 An index directory holds ``faiss.index``, ``metadata.sqlite`` and ``manifest.json``. It is
 never modified in place: ``build``, ``add`` and ``remove`` write a new directory and swap it
-in atomically (``index.atomic``), so an open MapIndex always sees one consistent build.
+in atomically (``datasets.files``), so an open MapIndex always sees one consistent build.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import faiss
 import numpy as np
 
 from index import kinds
+from index.errors import IndexCorruptError, IndexMismatchError
 from index.manifest import (
     check_compatible,
     make_manifest,
@@ -24,7 +25,6 @@ from index.manifest import (
 )
 from index.metadata import METADATA_FILE, MetadataReader, write_metadata
 from index.records import SubmapRecord, bounding_box
-from model.errors import IndexCorruptError, IndexMismatchError
 from model.spec import DESCRIPTOR_SPEC, DescriptorSpec
 
 log = logging.getLogger(__name__)
@@ -208,7 +208,7 @@ def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[Subma
     ``kind_requested`` ("auto" or a kind) is kept so that ``add`` and ``remove`` can re-choose
     an automatically chosen kind as the map grows or shrinks.
 
-    The caller swaps the directory into place (see ``index.atomic.replace_dir``).
+    The caller swaps the directory into place (see ``datasets.files.replace_dir``).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

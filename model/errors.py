@@ -1,7 +1,9 @@
-"""The project's error hierarchy, in one place.
+"""The root of the project's error hierarchy and the errors of the encoder runtime.
 
 Every message says what was expected and what was found. `service/` maps these classes to
 HTTP status codes once, the CLIs map them to exit codes; each class carries a stable `code`.
+Errors of the other packages derive from :class:`RprError` and live next to the code that
+raises them (`datasets.errors`, `index.errors`).
 """
 
 
@@ -53,31 +55,27 @@ class ConfigError(RprError):
     code = "config"
 
 
-class DatasetError(RprError):
-    """A dataset folder or file that does not follow the expected layout."""
+# Exit statuses shared by every command-line tool (rpr-data, rpr-index, rpr-serve, rpr-train,
+# rpr-eval), so scripts can tell a bad map from a busy index without parsing messages.
+EXIT_OK = 0
+EXIT_CHECK_FAILED = 1  # a check ran and failed (rpr-index verify)
+EXIT_USAGE = 2  # bad command line (argparse's own status)
+EXIT_ERROR = 3  # any other error of this project
+EXIT_INTERRUPTED = 130
+_EXIT_BY_CODE = {"dataset": 4, "index_mismatch": 5, "index_corrupt": 6, "index": 7, "config": 8,
+                 "checkpoint": 8, "index_busy": 10}
+EXIT_SCAN = 9  # every scan_* error and point_count
 
-    code = "dataset"
-
-
-class IndexError_(RprError):
-    """Base class of map-index errors (named with a trailing underscore to keep the builtin)."""
-
-    code = "index"
-
-
-class IndexMismatchError(IndexError_):
-    """An index whose manifest disagrees with the encoder (dimension, spec, weights digest)."""
-
-    code = "index_mismatch"
-
-
-class IndexCorruptError(IndexError_):
-    """An index whose files are missing or fail their checksums."""
-
-    code = "index_corrupt"
+EXIT_HELP = """\
+exit status:
+  0 success, 1 a check failed, 2 usage, 3 other error, 4 dataset, 5 index mismatch,
+  6 index corrupt, 7 index, 8 config or checkpoint, 9 scan, 10 index busy (retry later),
+  130 interrupted"""
 
 
-class IndexBusyError(IndexError_):
-    """Another build, add or remove is writing the same index directory."""
-
-    code = "index_busy"
+def exit_code(error: RprError) -> int:
+    """The documented exit status (:data:`EXIT_HELP`) of a command that failed with ``error``."""
+    code = error.code
+    if code.startswith("scan") or code in ("point_count", "unknown_format", "empty_scan"):
+        return EXIT_SCAN
+    return _EXIT_BY_CODE.get(code, EXIT_ERROR)

@@ -208,7 +208,7 @@ def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
 def _version() -> str:
     import model
 
-    return getattr(model, "__version__", "0")
+    return model.__version__
 
 
 # ---------------------------------------------------------------- middleware and errors

@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from model.errors import EXIT_HELP, exit_code
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rpr-serve",
         description="Serve POST /localize over a map index. Settings come from RPR_* environment "
-                    "variables and an optional settings file; flags override both.")
+                    "variables and an optional settings file; flags override both.",
+        epilog=EXIT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="store_true", help="print the version and exit")
     p.add_argument("--index", dest="index_dir", help="index folder (RPR_INDEX_DIR)")
     p.add_argument("--weights", help="encoder checkpoint (RPR_WEIGHTS); default packaged or seeded")
@@ -53,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
             return _check(settings)
     except RprError as exc:
         print(f"rpr-serve: {exc.code}: {exc}", file=sys.stderr)
-        return 2
+        return exit_code(exc)
 
     import uvicorn
 

@@ -2,7 +2,7 @@
 
 ``python -m service.demo`` (or ``make demo``):
 
-1. simulates the small town (``model.data.synth``) into ``./demo/map`` (kept for re-runs),
+1. simulates the small town (``sim.synth``) into ``./demo/map`` (kept for re-runs),
 2. builds an index from every run but the last (``./demo/index``),
 3. starts ``rpr-serve`` on a free loopback port in a subprocess,
 4. posts scans of the last run, driven on its own route and so at other headings: raw single
@@ -42,10 +42,10 @@ def _angle_deg(a: float, b: float) -> float:
 
 def prepare_demo(work: Path, seed: int = 0, rebuild: bool = False) -> tuple[Path, Path, str]:
     """Simulate (once) and index the mapped runs; returns (dataset, index folder, query run)."""
+    from datasets.layout import DATASET_JSON
     from index.build import build_index
-    from model.data.layout import DATASET_JSON
-    from model.data.synth import synthesize
     from model.encoder import Encoder
+    from sim.synth import synthesize
 
     dataset = work / "map"
     if rebuild or not (dataset / DATASET_JSON).is_file():
@@ -145,7 +145,7 @@ def spread(items: list, limit: int) -> list:
 
 def raw_scan_queries(dataset: Path, run: str, limit: int) -> list[Query]:
     """The run's raw single scans (KITTI format, sensor frame, need preprocessing)."""
-    from model.data.layout import read_scan_poses
+    from datasets.layout import read_scan_poses
 
     return [Query(str(p.timestamp), p.path, p.x, p.y, p.yaw, "kitti", False)
             for p in spread(read_scan_poses(dataset / run), limit)]
@@ -153,7 +153,7 @@ def raw_scan_queries(dataset: Path, run: str, limit: int) -> list[Query]:
 
 def submap_queries(dataset: Path, run: str, limit: int) -> list[Query]:
     """The run's accumulated 20 m submaps (benchmark form, oxford format)."""
-    from model.data.layout import read_run
+    from datasets.layout import read_run
 
     return [Query(str(s.timestamp), s.path, s.easting, s.northing, s.heading, "oxford", True)
             for s in spread(read_run(dataset / run), limit)]

@@ -7,12 +7,11 @@ Every error body has the same shape::
 
 from __future__ import annotations
 
+from index.errors import IndexCorruptError, IndexMismatchError
 from model.errors import (
     CheckpointError,
     ConfigError,
     EmptyScanError,
-    IndexCorruptError,
-    IndexMismatchError,
     PointCountError,
     RprError,
     ScanFormatError,

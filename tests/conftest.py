@@ -22,10 +22,26 @@ def kitti_mini() -> Path:
 @pytest.fixture(scope="session")
 def small_town(tmp_path_factory) -> Path:
     """The small simulated town (3 runs, ~150 submaps) with its sets, made once per session."""
-    from model.data.sets import write_sets
-    from model.data.synth import synthesize
+    from datasets.sets import write_sets
+    from sim.synth import synthesize
 
     root = tmp_path_factory.mktemp("town") / "small"
     synthesize(root, size="small", seed=0)
     write_sets(root)
     return root
+
+
+@pytest.fixture(scope="session")
+def kitti_root(kitti_mini) -> Path:
+    """The KITTI-mini root (name used by the dataset tests)."""
+    return kitti_mini
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> tuple[Path, dict]:
+    """The ``small`` simulated dataset with seed 0 (no sets), and its summary."""
+    from sim.synth import synthesize
+
+    out = tmp_path_factory.mktemp("synth") / "small"
+    summary = synthesize(out, size="small", seed=0)
+    return out, summary

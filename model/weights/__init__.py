@@ -4,4 +4,3 @@ from pathlib import Path
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "rprnet.pt"
-DEFAULT_BASELINE_WEIGHTS = WEIGHTS_DIR / "pointnetvlad-town.pt"  # the non-invariant peer, for rpr-eval

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from index.build import add_to_index, build_index, remove_from_index
+from index.errors import IndexBusyError
 from index.lock import lock_path_for, writer_lock
 from index.store import MapIndex
-from model.errors import IndexBusyError
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -62,7 +62,7 @@ def test_the_lock_file_is_removed_after_use(tmp_path):
 
 
 def test_add_or_remove_on_a_mistyped_path_creates_nothing(tmp_path, encoder):
-    from model.errors import IndexError_
+    from index.errors import IndexError_
 
     with pytest.raises(IndexError_, match="no such folder"):
         remove_from_index(tmp_path / "typo" / "idx", [1])

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from datasets.errors import DatasetError
 from index.build import build_index
 from index.sources import detect_layout, read_map
 from index.store import MapIndex
-from model.errors import DatasetError
 from model.io import write_kitti
 from tests.index.helpers import SHARED_DATA, benchmark_cloud
 
@@ -60,10 +60,10 @@ def test_poses_csv_folder_with_raw_scans(tmp_path):
 
 
 @pytest.mark.parametrize("text, message", [
-    ("file,x,y\na.bin,1,2\n", "expected columns x, y, z, missing z"),
+    ("file,x,y\na.bin,1,2\n", r"poses.csv:1: header file,x,y lacks column\(s\) z"),
     ("file,x,y,z\na.bin,1,2,3\n", r"scan 'a.bin' not found"),
     ("file,x,y,z,yaw\ns.bin,1,2,3,\n", "expected a rotation as qw,qx,qy,qz or yaw, found neither"),
-    ("file,x,y,z,yaw\ns.bin,1,two,3,0\n", r"poses.csv:2: column 'y' expected a number, found 'two'"),
+    ("file,x,y,z,yaw\ns.bin,1,two,3,0\n", r"poses.csv:2: column y is 'two', expected a number"),
     ("file,x,y,z,qw,qx,qy,qz\ns.bin,1,2,3,2,0,0,0\n", "quaternion norm expected ~1, found 2.000"),
 ])
 def test_poses_csv_errors_name_file_and_line(tmp_path, text, message):

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from index.build import add_to_index, build_index, remove_from_index
+from index.errors import IndexCorruptError, IndexError_, IndexMismatchError
 from index.kinds import stored_ids
 from index.manifest import MANIFEST_FILE
 from index.store import FAISS_FILE, MapIndex
 from index.verify import verify_index
-from model.errors import IndexCorruptError, IndexError_, IndexMismatchError
 from model.spec import DescriptorSpec
 from tests.index.helpers import HistogramEncoder, write_submap_map
 
@@ -159,7 +159,7 @@ def test_concurrent_searches_and_lookups_agree(built, encoder):
 
 @pytest.mark.parametrize("exchange", [True, False])
 def test_replace_dir_swaps_in_the_new_index(tmp_path, small_map, encoder, monkeypatch, exchange):
-    from index import atomic
+    from datasets import files as atomic
 
     if not exchange:  # file systems or kernels without renameat2: two renames
         monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)

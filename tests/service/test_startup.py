@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from model.errors import ConfigError, IndexMismatchError
+from index.errors import IndexMismatchError
+from model.errors import ConfigError
 from service.app import create_app
 from service.settings import load_settings
 
@@ -104,9 +105,9 @@ def test_cli_version_and_check(index_dirs, tmp_path):
     r = _run([sys.executable, "-m", "service.cli", "--version"])
     assert r.returncode == 0 and r.stdout.startswith("rpr-serve ")
     r = _run([sys.executable, "-m", "service.cli", "--check", "--index", str(tmp_path / "absent")])
-    assert r.returncode == 2 and "absent" in r.stderr and "config" in r.stderr
+    assert r.returncode == 8 and "absent" in r.stderr and "config" in r.stderr
     r = _run([sys.executable, "-m", "service.cli", "--check"], {"RPR_INDEX_DIR": str(index_dirs[2])})
-    assert r.returncode == 2 and "index_mismatch" in r.stderr
+    assert r.returncode == 5 and "index_mismatch" in r.stderr
 
 
 def test_docker_entrypoint_checks_and_dispatches(index_dirs, tmp_path):
