@@ -26,6 +26,7 @@ import numpy as np
 
 from datasets.files import replace_dir, staging_dir
 from index import kinds
+from index.clouds import CloudReader, CloudWriter, StoredCloud
 from index.errors import IndexError_, IndexMismatchError
 from index.lock import writer_lock
 from index.records import SubmapRecord
@@ -34,8 +35,15 @@ from index.store import MapIndex, write_index_dir
 from model.io import read_scan
 from model.preprocess import PrepareConfig, prepare
 from model.spec import DescriptorSpec
+from registration import RegistrationConfig, RegistrationInputError
+from registration import prepare as prepare_registration
 
 log = logging.getLogger(__name__)
+
+# Benchmark-form submaps are normalised to the unit ball; their registration clouds are scaled
+# by this nominal radius (metres) so the metric registration settings apply, and marked
+# non-metric: a pose verified on them is known up to scale.
+NOMINAL_SUBMAP_RADIUS_M = 25.0
 
 
 class EncoderLike(Protocol):
@@ -84,16 +92,20 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         prepare_config = prepare_config or PrepareConfig()
         chosen, reason = kinds.choose_kind(kind, len(items))
         log.info("index kind %s (%s)", chosen, reason)
-        descriptors, stats = encode_items(items, encoder, work_dir_for(out_dir), batch_size=batch_size,
-                                          workers=workers, progress=progress, prepare_config=prepare_config,
-                                          resume=resume)
+        descriptors, stored, stats = encode_items(items, encoder, work_dir_for(out_dir), batch_size=batch_size,
+                                                  workers=workers, progress=progress,
+                                                  prepare_config=prepare_config, resume=resume)
         ids = np.arange(len(items), dtype=np.int64)
+        clouds = CloudWriter()
+        for i, cloud in zip(ids, stored, strict=True):
+            if cloud is not None:
+                clouds.add(int(i), cloud)
         index, params = kinds.make_index(chosen, encoder.spec.dim, train=descriptors)
         index.add_with_ids(descriptors, ids)
         records = [_record(int(i), it) for i, it in zip(ids, items, strict=True)]
         manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
                            next_id=len(items), sources=[str(Path(map_dir).resolve())],
-                           preprocess=prepare_config.to_dict(), kind_requested=kind)
+                           preprocess=prepare_config.to_dict(), kind_requested=kind, clouds=clouds)
         shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
         wall = time.perf_counter() - t0
         return {"index_dir": str(out_dir), "index_id": manifest["index_id"], "layout": layout,
@@ -118,6 +130,7 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
             prepare_config = prepare_config or PrepareConfig(**manifest.get("preprocess", {}))
             records = current.records()
             index = current.faiss_index
+            clouds = _copy_clouds(index_dir, {r.id for r in records})
         finally:
             current.close()
         layout, items = read_map(more_dir, fmt)
@@ -125,9 +138,9 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
         fresh = [it for it in items if str(it.path.resolve()) not in known]
         if len(fresh) < len(items):
             log.info("skipping %d scans already in the index", len(items) - len(fresh))
-        descriptors, stats = encode_items(fresh, encoder, work_dir_for(index_dir), batch_size=batch_size,
-                                          workers=workers, progress=progress, prepare_config=prepare_config,
-                                          resume=resume)
+        descriptors, stored, stats = encode_items(fresh, encoder, work_dir_for(index_dir), batch_size=batch_size,
+                                                  workers=workers, progress=progress,
+                                                  prepare_config=prepare_config, resume=resume)
         next_id = int(manifest.get("next_id", max((r.id for r in records), default=-1) + 1))
         ids = np.arange(next_id, next_id + len(fresh), dtype=np.int64)
         kind, params = manifest["kind"], manifest["params"]
@@ -145,11 +158,14 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
             params = kinds.grown_hnsw_params(params, len(records) + len(fresh))
             kinds.apply_search_params(index, kind, params)
         records += [_record(int(i), it) for i, it in zip(ids, fresh, strict=True)]
+        for i, cloud in zip(ids, stored, strict=True):
+            if cloud is not None:
+                clouds.add(int(i), cloud)
         new_manifest = _commit(index_dir, index, records, encoder=encoder, kind=kind,
                                params=params, next_id=next_id + len(fresh),
                                sources=manifest.get("sources", []) + [str(Path(more_dir).resolve())],
                                preprocess=prepare_config.to_dict(),
-                               kind_requested=manifest.get("kind_requested"))
+                               kind_requested=manifest.get("kind_requested"), clouds=clouds)
         shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
                 "added": len(fresh), "skipped": len(items) - len(fresh), "count": len(records),
@@ -173,6 +189,7 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
         finally:
             current.close()
         drop = {int(i) for i in ids}
+        clouds = _copy_clouds(index_dir, {r.id for r in records} - drop)
         unknown = sorted(drop - {r.id for r in records})
         if unknown:
             raise IndexError_(f"{index_dir}: ids {_short(unknown)} are not in the index (it holds {len(records)} submaps); nothing removed")
@@ -199,18 +216,20 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
                                params=params if switch is not None else (params or manifest["params"]),
                                next_id=manifest["next_id"], sources=manifest.get("sources", []),
                                preprocess=manifest.get("preprocess", {}),
-                               kind_requested=manifest.get("kind_requested"))
+                               kind_requested=manifest.get("kind_requested"), clouds=clouds)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
                 "count": len(kept_records), "kind": kind}
 
 
 def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, batch_size: int = 16,
                  workers: int = 2, progress: bool = True, prepare_config: PrepareConfig | None = None,
-                 resume: bool = True) -> tuple[np.ndarray, dict]:
-    """Descriptors of ``items`` in their order, encoding only what ``work_dir`` does not hold yet.
+                 resume: bool = True) -> tuple[np.ndarray, list[StoredCloud | None], dict]:
+    """Descriptors and registration clouds of ``items`` in their order, encoding only what
+    ``work_dir`` does not hold yet.
 
     Returns:
-        ((n, dim) float32 descriptors, stats with encoded, resumed, encode_s, wall_s,
+        ((n, dim) float32 descriptors, the items' stored clouds (None where a scan has too few
+        points to register), stats with encoded, resumed, encode_s, wall_s,
         submaps_per_s and encoder_busy, the share of the wall time spent inside the encoder).
     """
     if batch_size < 1:
@@ -235,26 +254,27 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
     encode_s = 0.0
     chunk_no = len(list(work_dir.glob("chunk-??????.npz")))
 
-    def flush(batch: list[tuple[str, np.ndarray]]) -> None:
+    def flush(batch: list[tuple[str, np.ndarray, StoredCloud | None]]) -> None:
         nonlocal encode_s, chunk_no
         t = time.perf_counter()
-        out = np.asarray(encoder.encode(np.stack([c for _, c in batch])), dtype=np.float32)
+        out = np.asarray(encoder.encode(np.stack([c for _, c, _ in batch])), dtype=np.float32)
         encode_s += time.perf_counter() - t
         try:
             spec.check(out)
         except ValueError as e:
             raise IndexMismatchError(f"the encoder's output does not follow its own spec: {e}") from None
-        _save_chunk(work_dir, chunk_no, [k for k, _ in batch], out)
+        _save_chunk(work_dir, chunk_no, [k for k, _, _ in batch], out, [c for _, _, c in batch])
         chunk_no += 1
-        done.update(zip((k for k, _ in batch), out, strict=True))
+        done.update((k, (d, c)) for (k, _, c), d in zip(batch, out, strict=True))
         bar.update(len(batch))
         # tqdm shows s/submap below one a second; say submaps/s always
         bar.set_postfix_str(f"{(bar.n - resumed) / (time.perf_counter() - t0):.2f} submaps/s")
 
     try:
-        batch: list[tuple[str, np.ndarray]] = []
-        for key, cloud in _prepared(todo, workers, prepare_config, window=max(2 * batch_size, 4 * workers)):
-            batch.append((key, cloud))
+        batch: list[tuple[str, np.ndarray, StoredCloud | None]] = []
+        for key, (cloud, stored) in _prepared(todo, workers, prepare_config,
+                                              window=max(2 * batch_size, 4 * workers)):
+            batch.append((key, cloud, stored))
             if len(batch) == batch_size:
                 flush(batch)
                 batch = []
@@ -263,22 +283,23 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    descriptors = (np.stack([done[k] for k in keys]).astype(np.float32) if keys
+    descriptors = (np.stack([done[k][0] for k in keys]).astype(np.float32) if keys
                    else np.zeros((0, spec.dim), np.float32))
+    stored = [done[k][1] for k in keys]
     stats = {
         "encoded": len(todo), "resumed": resumed, "encode_s": round(encode_s, 3), "wall_s": round(wall, 3),
         "submaps_per_s": round(len(todo) / wall, 2) if len(todo) and wall > 0 else None,
         "encoder_submaps_per_s": round(len(todo) / encode_s, 2) if len(todo) and encode_s > 0 else None,
         "encoder_busy": round(encode_s / wall, 3) if wall > 0 and len(todo) else None,
     }
-    return descriptors, stats
+    return descriptors, stored, stats
 
 
 def _prepared(todo: list[tuple[str, MapItem]], workers: int, config: PrepareConfig, window: int):
     """Yield (key, prepared cloud) in order, reading up to ``window`` scans ahead in threads."""
     if workers <= 0:
         for key, item in todo:
-            yield key, load_cloud(item, config)
+            yield key, load_entry(item, config)
         return
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rpr-read") as pool:
         pending: deque[tuple[str, Future]] = deque()
@@ -289,7 +310,7 @@ def _prepared(todo: list[tuple[str, MapItem]], workers: int, config: PrepareConf
                     nxt = next(source, None)
                     if nxt is None:
                         break
-                    pending.append((nxt[0], pool.submit(load_cloud, nxt[1], config)))
+                    pending.append((nxt[0], pool.submit(load_entry, nxt[1], config)))
                 if not pending:
                     return
                 key, fut = pending.popleft()
@@ -304,6 +325,38 @@ def load_cloud(item: MapItem, config: PrepareConfig) -> np.ndarray:
     return prepare(read_scan(item.path, item.fmt), config)
 
 
+def load_entry(item: MapItem, config: PrepareConfig) -> tuple[np.ndarray, StoredCloud | None]:
+    """One scan's network input and its registration cloud (None when too sparse to register)."""
+    points = read_scan(item.path, item.fmt)
+    return prepare(points, config), registration_cloud(points, benchmark_form=item.fmt == "oxford")
+
+
+def registration_cloud(points: np.ndarray, *, benchmark_form: bool = False,
+                       config: RegistrationConfig | None = None) -> StoredCloud | None:
+    """The stored registration form of a scan (sensor frame, metres) or a benchmark submap."""
+    xyz = np.asarray(points, np.float64)[:, :3]
+    unit = NOMINAL_SUBMAP_RADIUS_M if benchmark_form else 1.0
+    try:
+        reg = prepare_registration(xyz * unit, config or RegistrationConfig())
+    except RegistrationInputError as e:
+        log.warning("no registration cloud for a scan of %d points: %s", len(xyz), e)
+        return None
+    return StoredCloud(arrays=reg.to_compact(), metric=not benchmark_form, unit=unit)
+
+
+def _copy_clouds(index_dir: Path, keep: set[int]) -> CloudWriter:
+    """The stored clouds of the entries ``keep`` of an existing index (none if it has none)."""
+    writer = CloudWriter()
+    if CloudReader.present(index_dir):
+        reader = CloudReader(index_dir)
+        for entry_id in sorted(keep):
+            cloud = reader.get(entry_id)
+            if cloud is not None:
+                writer.add(entry_id, StoredCloud({k: np.array(v) for k, v in cloud.arrays.items()},
+                                                 cloud.metric, cloud.unit))
+    return writer
+
+
 def _record(submap_id: int, it: MapItem) -> SubmapRecord:
     return SubmapRecord(id=submap_id, source=str(it.path.resolve()), run=it.run, timestamp=int(it.timestamp),
                         x=float(it.x), y=float(it.y), z=float(it.z), qw=it.qw, qx=it.qx, qy=it.qy,
@@ -311,13 +364,14 @@ def _record(submap_id: int, it: MapItem) -> SubmapRecord:
 
 
 def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: str, params: dict,
-            next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None) -> dict:
+            next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None,
+            clouds: CloudWriter | None = None) -> dict:
     staged = staging_dir(target)
     try:
         manifest = write_index_dir(staged, index, records, spec=encoder.spec, encoder_config=encoder.config,
                                    weights_digest=encoder.weights_digest, kind=kind, params=params,
                                    next_id=next_id, sources=sources, preprocess=preprocess,
-                                   kind_requested=kind_requested)
+                                   kind_requested=kind_requested, clouds=clouds)
         replace_dir(staged, target)
     finally:
         shutil.rmtree(staged, ignore_errors=True)
@@ -348,19 +402,32 @@ def _load_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig) -> d
         log.info("discarding %s: made with other weights or preprocessing", work_dir)
         shutil.rmtree(work_dir, ignore_errors=True)
         return {}
-    done: dict[str, np.ndarray] = {}
+    done: dict[str, tuple[np.ndarray, StoredCloud | None]] = {}
     for chunk in sorted(work_dir.glob("chunk-??????.npz")):
         try:
             with np.load(chunk, allow_pickle=False) as z:
-                done.update(zip(z["keys"].tolist(), z["descriptors"], strict=True))
+                keys = z["keys"].tolist()
+                done.update(zip(keys, zip(z["descriptors"], _chunk_clouds(z, len(keys)), strict=True),
+                                strict=True))
         except Exception as e:  # a chunk cut short by a crash: encode its submaps again
             log.warning("ignoring unreadable partial result %s (%s)", chunk, e)
     return done
 
 
-def _save_chunk(work_dir: Path, n: int, keys: list[str], descriptors: np.ndarray) -> None:
+def _save_chunk(work_dir: Path, n: int, keys: list[str], descriptors: np.ndarray,
+                clouds: list[StoredCloud | None]) -> None:
     tmp = work_dir / f"chunk-{n:06d}.tmp.npz"
-    np.savez(tmp, keys=np.array(keys), descriptors=descriptors)
+    arrays: dict[str, np.ndarray] = {
+        "has_cloud": np.array([c is not None for c in clouds], bool),
+        "metric": np.array([c.metric if c else True for c in clouds], bool),
+        "unit": np.array([c.unit if c else 1.0 for c in clouds], np.float32),
+    }
+    present = [c for c in clouds if c is not None]
+    for name in (sorted(present[0].arrays) if present else []):
+        parts = [np.asarray(c.arrays[name]) for c in present]
+        arrays[f"cloud.{name}"] = np.concatenate(parts, axis=0)
+        arrays[f"count.{name}"] = np.array([len(p) for p in parts], np.int64)
+    np.savez(tmp, keys=np.array(keys), descriptors=descriptors, **arrays)
     tmp.rename(work_dir / f"chunk-{n:06d}.npz")  # whole chunks only, even if killed mid-write
 
 
@@ -375,3 +442,22 @@ def _short(values: list[int], n: int = 10) -> str:
     text = ", ".join(map(str, values[:n]))
     return text + (f", ... ({len(values)} in all)" if len(values) > n else "")
 
+
+
+def _chunk_clouds(z, n: int) -> list[StoredCloud | None]:
+    """The stored clouds saved with a work chunk by :func:`_save_chunk`."""
+    if "has_cloud" not in z.files:  # a chunk of an older build: its entries get no cloud
+        return [None] * n
+    names = [f[len("cloud."):] for f in z.files if f.startswith("cloud.")]
+    starts = {name: np.concatenate([[0], np.cumsum(z[f"count.{name}"])]) for name in names}
+    rows = {name: z[f"cloud.{name}"] for name in names}
+    out: list[StoredCloud | None] = []
+    j = 0
+    for has, metric, unit in zip(z["has_cloud"], z["metric"], z["unit"], strict=True):
+        if not has:
+            out.append(None)
+            continue
+        arrays = {name: rows[name][starts[name][j]:starts[name][j + 1]] for name in names}
+        out.append(StoredCloud(arrays, bool(metric), float(unit)))
+        j += 1
+    return out

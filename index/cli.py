@@ -82,7 +82,20 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--format", choices=SCAN_FORMATS, default=None, help="scan format (default: from the suffix)")
     q.add_argument("-k", type=int, default=5, help="neighbours (default 5)")
     q.add_argument("--weights", default=None, help="encoder checkpoint (default: packaged weights)")
+    q.add_argument("--no-verify", action="store_true",
+                   help="descriptor ranking only (default: re-rank the top --verify-k by registration)")
+    q.add_argument("--verify-k", type=int, default=10, help="candidates to verify (default 10)")
     q.add_argument("--json", action="store_true")
+
+    c = sub.add_parser("calibrate", help="fit the confidence of verified answers on the map's own revisits")
+    c.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    c.add_argument("--target-precision", type=float, default=0.99,
+                   help="precision of 'matched' answers the threshold is set for (default 0.99)")
+    c.add_argument("--radius", type=float, default=5.0, help="a right answer is within this many metres (default 5)")
+    c.add_argument("--queries", type=int, default=200, help="map entries used as queries (default 200)")
+    c.add_argument("-k", type=int, default=10, help="candidates verified per query (default 10)")
+    c.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    c.add_argument("--json", action="store_true")
     return p
 
 
@@ -238,15 +251,42 @@ def _query(args) -> int:
     with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
                        expected_weights_digest=encoder.weights_digest) as idx:
         config = PrepareConfig(**idx.manifest.get("preprocess", {}))
-        cloud = prepare(read_scan(args.scan, args.format or format_from_suffix(args.scan)), config)
+        points = read_scan(args.scan, args.format or format_from_suffix(args.scan))
+        cloud = prepare(points, config)
         descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)
-        scores, ids = idx.search(descriptor, args.k)
+        scores, ids = idx.search(descriptor, max(args.k, 0 if args.no_verify else args.verify_k))
         hits = [(float(s), r) for s, r in zip(scores[0], idx.metadata(ids[0]), strict=True) if r is not None]
+        verdict = None
+        if not args.no_verify and idx.has_clouds:
+            from index.verification import verify
+
+            verdict = verify(idx, points, [r.id for _, r in hits[:args.verify_k]],
+                             calibration=idx.manifest.get("calibration"))
+            score_of = {r.id: s for s, r in hits}
+            rec_of = {r.id: r for _, r in hits}
+            hits = [(score_of[v.id], rec_of[v.id]) for v in verdict.candidates][:args.k]
+        else:
+            hits = hits[:args.k]
     if args.json:
-        print(json.dumps({"index_id": idx.index_id, "scan": str(args.scan),
-                          "results": [{"rank": n + 1, "score": s, **r.to_dict()} for n, (s, r) in enumerate(hits)]},
-                         indent=2))
+        out = {"index_id": idx.index_id, "scan": str(args.scan),
+               "results": [{"rank": n + 1, "score": s, **r.to_dict()} for n, (s, r) in enumerate(hits)]}
+        if verdict is not None:
+            best = verdict.candidates[0] if verdict.candidates else None
+            out.update(status=verdict.status, confidence=verdict.confidence, verify_ms=round(verdict.verify_ms, 1),
+                       pose=None if best is None or best.pose is None else best.pose.tolist(),
+                       fitness=None if best is None else best.fitness, inliers=None if best is None else best.inliers)
+        print(json.dumps(out, indent=2))
         return 0
+    if verdict is not None:
+        best = verdict.candidates[0] if verdict.candidates else None
+        print(f"status {verdict.status}, confidence {verdict.confidence:.3f}, verified {len(verdict.candidates)} "
+              f"candidates in {verdict.verify_ms:.0f} ms")
+        if best is not None and best.pose is not None:
+            x, y, z = best.pose[:3, 3]
+            print(f"pose of the scan in the map: x {x:.2f} y {y:.2f} z {z:.2f} (entry {best.id}, "
+                  f"{best.inliers} inliers, fitness {best.fitness:.2f})")
+    elif not args.no_verify:
+        print("(this index stores no registration clouds: descriptor ranking only; rebuild it to verify)")
     print(f"{'rank':>4} {'id':>7} {'score':>7} {'run':<12} {'timestamp':>17} {'x':>10} {'y':>10} {'z':>8} {'yaw':>7}")
     for n, (s, r) in enumerate(hits):
         yaw = "" if r.yaw is None else f"{r.yaw:7.3f}"
@@ -254,7 +294,28 @@ def _query(args) -> int:
     return 0
 
 
-_COMMANDS = {"build": _build, "add": _add, "remove": _remove, "info": _info, "verify": _verify, "query": _query}
+def _calibrate(args) -> int:
+    from index.calibrate import calibrate
+
+    summary = calibrate(args.index_dir, target_precision=args.target_precision, radius_m=args.radius,
+                        k=args.k, max_queries=args.queries, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    cal = summary["calibration"]
+    print(f"calibrated {args.index_dir} on {summary['queries']} of its own revisits "
+          f"({summary['correct_at_1']} right at rank 1 after verification)")
+    print(f"  threshold: confidence {cal['threshold']:.3f} (>= {cal['inlier_threshold']:.0f} inliers) "
+          f"for precision {cal['target_precision']}")
+    print(f"  matched answers: precision {summary['precision_matched']}, recall {summary['recall_matched']}")
+    if summary["unmapped_queries"]:
+        print(f"  queries of places the map lacks: {summary['unmapped_queries']}, "
+              f"answered unknown {summary['unmapped_unknown']}")
+    return 0
+
+
+_COMMANDS = {"build": _build, "add": _add, "remove": _remove, "info": _info, "verify": _verify, "query": _query,
+             "calibrate": _calibrate}
 
 if __name__ == "__main__":
     sys.exit(main())

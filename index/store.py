@@ -15,6 +15,7 @@ import faiss
 import numpy as np
 
 from index import kinds
+from index.clouds import CloudReader, StoredCloud
 from index.errors import IndexCorruptError, IndexMismatchError
 from index.manifest import (
     check_compatible,
@@ -44,6 +45,7 @@ class MapIndex:
         self.faiss_index = faiss_index
         self._meta = meta
         self.spec = DescriptorSpec.from_dict(manifest["spec"])
+        self._clouds = CloudReader(self.index_dir) if CloudReader.present(self.index_dir) else None
 
     @classmethod
     def open(cls, index_dir: str | Path, *, expected_spec: DescriptorSpec | None = DESCRIPTOR_SPEC,
@@ -148,6 +150,15 @@ class MapIndex:
         """The record of one submap id, or None."""
         return self._meta.lookup([submap_id]).get(int(submap_id))
 
+    @property
+    def has_clouds(self) -> bool:
+        """Whether the index stores registration clouds (built since clouds were added)."""
+        return self._clouds is not None
+
+    def cloud(self, submap_id: int) -> StoredCloud | None:
+        """The stored registration cloud of one entry (memory-mapped), or None."""
+        return self._clouds.get(int(submap_id)) if self._clouds is not None else None
+
     def records(self) -> list[SubmapRecord]:
         """Every record, by id."""
         return self._meta.all()
@@ -202,7 +213,7 @@ def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
 def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[SubmapRecord], *,
                     spec: DescriptorSpec, encoder_config: dict, weights_digest: str, kind: str,
                     params: dict, next_id: int, sources: list[str], preprocess: dict,
-                    kind_requested: str | None = None) -> dict:
+                    kind_requested: str | None = None, clouds=None) -> dict:
     """Write a complete index into the empty directory ``out_dir``; returns its manifest.
 
     ``kind_requested`` ("auto" or a kind) is kept so that ``add`` and ``remove`` can re-choose
@@ -217,6 +228,8 @@ def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[Subma
         raise IndexCorruptError(f"{out_dir}: refusing to write an index whose FAISS ids and metadata ids differ")
     faiss.write_index(faiss_index, str(out_dir / FAISS_FILE))
     write_metadata(out_dir / METADATA_FILE, records)
+    if clouds is not None and len(clouds):
+        clouds.write(out_dir)
     manifest = make_manifest(
         out_dir, spec=spec, encoder_config=encoder_config, weights_digest=weights_digest,
         count=faiss_index.ntotal, kind=kind, params=params, next_id=next_id,

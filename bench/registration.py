@@ -1,0 +1,210 @@
+"""Benchmark of registration (package ``registration``) on the real KITTI scans of shared/data.
+
+Prints, for the default configuration (and the fine-alignment variants):
+
+- ms per cloud for the features (``prepare``), and ms per pair for the global and fine steps
+  and the scoring, median / p90;
+- success rate (rotation < 2 deg and translation < 0.5 m) and median rotation / translation
+  error over KITTI pairs (frames a few metres apart in each of sequences 00-05) with the
+  source unrotated, turned 180 degrees in yaw, and under a random SO(3) rotation;
+- the verification scenario of issue 12: one query's features computed once, then 10 stored
+  candidates (read back from their compact arrays) registered onto it, ms per query.
+
+Run: ``.venv/bin/python bench/registration.py [--repeats 3] [--json out.json]``. On a shared
+machine compare within one run; the load average at the start is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+# Run as a script, this file's folder comes first on sys.path and this module, named
+# "registration" too, would shadow the package: put the project root there instead.
+sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
+
+from registration import (  # noqa: E402
+    RegCloud,
+    RegistrationConfig,
+    prepare,
+    register,
+    verify_candidates,
+)
+
+KITTI = ROOT.parent / "shared" / "data" / "kitti-mini"
+SEQS = ("00", "01", "02", "03", "04", "05")
+PAIRS = ((0, 9), (0, 5), (3, 9))
+
+
+def scan(seq: str, frame: int) -> np.ndarray:
+    path = KITTI / "sequences" / seq / "velodyne" / f"{frame:06d}.bin"
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+
+
+def velo_poses(seq: str) -> list[np.ndarray]:
+    tr = np.eye(4)
+    for line in (KITTI / "sequences" / seq / "calib.txt").read_text().splitlines():
+        if line.startswith("Tr"):
+            tr[:3] = np.array(line.split()[1:], dtype=float).reshape(3, 4)
+    out = []
+    for row in np.loadtxt(KITTI / "poses" / f"{seq}.txt").reshape(-1, 3, 4):
+        p = np.eye(4)
+        p[:3] = row
+        out.append(p @ tr)
+    return out
+
+
+def errors(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    d = est[:3, :3] @ truth[:3, :3].T
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+    return rot, float(np.linalg.norm(est[:3, 3] - truth[:3, 3]))
+
+
+def stats(xs: list[float]) -> str:
+    return f"{np.median(xs):7.1f} / {np.percentile(xs, 90):7.1f}"
+
+
+def turn(mode: str, i: int) -> np.ndarray:
+    m = np.eye(4)
+    if mode == "yaw180":
+        m[:3, :3] = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    elif mode == "so3":
+        m[:3, :3] = Rotation.random(random_state=100 + i).as_matrix()
+    return m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3, help="timing repeats per pair (median kept)")
+    ap.add_argument("--json", type=Path, help="write the figures here too")
+    args = ap.parse_args()
+    if not KITTI.is_dir():
+        raise SystemExit(f"KITTI scans not found at {KITTI}")
+    print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores); repeats {args.repeats}")
+    results: dict = {}
+
+    variants = {
+        "GICP (default)": RegistrationConfig(),
+        "PLANE_ICP": RegistrationConfig(fine_method="PLANE_ICP"),
+        "global only": RegistrationConfig(fine_method="none"),
+        "fast: 40 m, 500 kp, PLANE_ICP": RegistrationConfig(
+            max_range=40.0,
+            max_keypoints=500,
+            max_matches=300,
+            fine_method="PLANE_ICP",
+            fine_iterations=10,
+        ),
+    }
+    raw = {(s, f): scan(s, f) for s in SEQS for f in range(10)}
+    poses = {s: velo_poses(s) for s in SEQS}
+
+    # Features per cloud (timed on the unrotated scans; the cost does not depend on rotation).
+    cfg = variants["GICP (default)"]
+    feat_ms = []
+    for key in sorted(raw):
+        ts = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            prepare(raw[key], cfg)
+            ts.append((time.perf_counter() - t) * 1e3)
+        feat_ms.append(float(np.median(ts)))
+    prepared = {k: prepare(v, cfg) for k, v in raw.items()}
+    sizes = [sum(a.nbytes for a in c.to_compact().values()) for c in prepared.values()]
+    print(
+        f"\nfeatures per cloud: {stats(feat_ms)} ms (p50 / p90), "
+        f"{np.median([len(c) for c in prepared.values()]):.0f} voxel points, "
+        f"{np.median([len(c.keypoints) for c in prepared.values()]):.0f} keypoints, "
+        f"compact form {np.median(sizes) / 1e3:.0f} KB (max {max(sizes) / 1e3:.0f} KB)"
+    )
+    results["features_ms"] = {
+        "p50": float(np.median(feat_ms)),
+        "p90": float(np.percentile(feat_ms, 90)),
+    }
+
+    header = "| variant | rotation | pairs | success | rot err deg (p50) | trans err m (p50) | global ms p50/p90 | fine ms p50/p90 | score ms p50/p90 | pair total ms p50/p90 |"
+    print("\n" + header + "\n" + "|---" * 10 + "|")
+    for name, vcfg in variants.items():
+        for mode in ("none", "yaw180", "so3"):
+            rec = {
+                "ok": [],
+                "rot": [],
+                "trans": [],
+                "global": [],
+                "fine": [],
+                "score": [],
+                "total": [],
+            }
+            for i, (s, (a, b)) in enumerate((s, p) for s in SEQS for p in PAIRS):
+                m = turn(mode, i)
+                truth = np.linalg.inv(poses[s][b]) @ poses[s][a] @ np.linalg.inv(m)
+                src = prepare(raw[(s, a)] @ m[:3, :3].T, vcfg)
+                tgt = (
+                    prepared[(s, b)]
+                    if vcfg.max_range == cfg.max_range
+                    else prepare(raw[(s, b)], vcfg)
+                )
+                runs = []
+                for _ in range(args.repeats):
+                    tgt = RegCloud(tgt.points, tgt.normals, tgt.keypoints, tgt.features, tgt.voxel)
+                    runs.append(register(src, tgt, vcfg))  # fresh target caches: a stored entry
+                res = runs[-1]
+                rot, trans = errors(res.transform, truth)
+                rec["ok"].append(rot < 2.0 and trans < 0.5)
+                rec["rot"].append(rot)
+                rec["trans"].append(trans)
+                for k in ("global", "fine", "score"):
+                    rec[k].append(float(np.median([r.stages_ms[k] for r in runs])))
+                rec["total"].append(float(np.median([r.time_ms for r in runs])))
+            n = len(rec["ok"])
+            print(
+                f"| {name} | {mode} | {n} | {sum(rec['ok'])}/{n} | {np.median(rec['rot']):.2f} | "
+                f"{np.median(rec['trans']):.3f} | {stats(rec['global'])} | {stats(rec['fine'])} | "
+                f"{stats(rec['score'])} | {stats(rec['total'])} |"
+            )
+            results[f"{name}/{mode}"] = {
+                k: (float(np.mean(v)) if k == "ok" else float(np.median(v))) for k, v in rec.items()
+            }
+
+    # Issue 12's scenario: query features once + 10 stored candidates (9 from the query's own
+    # sequence, one from another), the query turned 180 degrees.
+    for name in ("GICP (default)", "fast: 40 m, 500 kp, PLANE_ICP"):
+        vcfg = variants[name]
+        compact = {k: prepare(v, vcfg).to_compact() for k, v in raw.items()}
+        per_query, feat_q = [], []
+        for i, s in enumerate(SEQS):
+            other = SEQS[(i + 1) % len(SEQS)]
+            keys = [(s, f) for f in range(1, 10)] + [(other, 0)]
+            q = raw[(s, 0)] @ turn("yaw180", 0)[:3, :3].T
+            ts = []
+            for _ in range(args.repeats):
+                cands = [RegCloud.from_compact(compact[k]) for k in keys]
+                t = time.perf_counter()
+                res = verify_candidates(q, cands, vcfg)
+                ts.append((time.perf_counter() - t) * 1e3)
+            per_query.append(float(np.median(ts)))
+            feat_q.append(res[0].stages_ms["features"])
+        print(
+            f"\n[{name}] verify 10 candidates (query features once + 10 x global+fine+score): "
+            f"{stats(per_query)} ms p50 / p90 per query, of which query features "
+            f"{np.median(feat_q):.1f} ms; target 40 ms p50: "
+            f"{'met' if np.median(per_query) <= 40 else 'NOT met'}"
+        )
+        results[f"verify10_ms/{name}"] = {
+            "p50": float(np.median(per_query)),
+            "p90": float(np.percentile(per_query, 90)),
+            "query_features_p50": float(np.median(feat_q)),
+        }
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

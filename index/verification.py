@@ -1,0 +1,181 @@
+"""Verified answers: re-rank descriptor candidates by registration, give a 6-DoF pose and a status.
+
+The descriptor search proposes the top-k entries; each is registered against the query
+(:mod:`registration`, any relative rotation), scored, and the list re-ranked by that score.
+The best candidate's transform composed with its stored pose is the query's pose in the map
+frame. A confidence in [0, 1] comes from a logistic fit of the score on the map's own revisits
+(:func:`calibrate`, stored in the manifest's ``calibration``); below the calibrated threshold
+the answer is ``unknown``, and two strong candidates at different places make it ``ambiguous``.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from index.records import SubmapRecord
+from registration import RegCloud, RegistrationConfig, verify_candidates
+from registration import prepare as prepare_registration
+
+# Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
+# (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py). Calibrate a
+# map to replace it by its own fit.
+DEFAULT_CALIBRATION = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
+                       "target_precision": None, "samples": 0}
+AMBIGUOUS_DISTANCE_M = 10.0  # two verified candidates farther apart than this disagree on the place
+
+
+@dataclass(frozen=True)
+class VerifiedCandidate:
+    """One candidate after registration."""
+
+    id: int
+    rank_before: int  # 0-based rank in the descriptor search
+    transform: np.ndarray  # 4x4, query points -> candidate frame
+    pose: np.ndarray | None  # 4x4, the query's sensor pose in the map frame (None: entry has no pose)
+    fitness: float
+    inliers: int
+    rmse: float
+    confidence: float
+    metric: bool
+    time_ms: float
+
+
+@dataclass(frozen=True)
+class Verdict:
+    status: str  # "matched", "ambiguous" or "unknown"
+    confidence: float
+    candidates: list[VerifiedCandidate]  # re-ranked, best first
+    verify_ms: float
+
+
+def record_pose(record: SubmapRecord) -> np.ndarray | None:
+    """The 4x4 sensor pose of a map entry in the map frame (None when it has no rotation)."""
+    if record.qw is None:
+        if record.yaw is None:
+            return None
+        c, s = math.cos(record.yaw), math.sin(record.yaw)
+        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    else:
+        w, x, y, z = record.qw, record.qx, record.qy, record.qz
+        rot = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ])
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = (record.x, record.y, record.z)
+    return pose
+
+
+def confidence_of(inliers: int, fitness: float, calibration: dict) -> float:
+    """The calibrated probability that a verified candidate is the right place."""
+    feature = inliers if calibration.get("feature", "inliers") == "inliers" else fitness
+    z = calibration["a"] * feature + calibration["b"]
+    return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
+
+
+def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
+           config: RegistrationConfig | None = None, calibration: dict | None = None,
+           workers: int = 1) -> Verdict:
+    """Register the query scan (sensor frame, metres) against stored candidates and decide.
+
+    Args:
+        map_index: an open ``MapIndex`` with stored clouds.
+        query_points: (n, 3+) raw points of the query.
+        candidate_ids: the descriptor search's ids, best first (-1 padding is skipped).
+        config: registration settings (default: the builder's).
+        calibration: the manifest's calibration (default: :data:`DEFAULT_CALIBRATION`).
+        workers: threads registering candidates side by side.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    cfg = config or RegistrationConfig()
+    cal = calibration or DEFAULT_CALIBRATION
+    query = prepare_registration(np.asarray(query_points, np.float64)[:, :3], cfg)
+    entries = []
+    for rank, cid in enumerate(int(c) for c in candidate_ids):
+        stored = map_index.cloud(cid) if cid >= 0 else None
+        if stored is not None:
+            entries.append((rank, cid, stored))
+    clouds = [RegCloud.from_compact(s.arrays) for _, _, s in entries]
+    results = _register_all(query, clouds, cfg, workers)
+    records = map_index.metadata([cid for _, cid, _ in entries])
+    verified = []
+    for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True):
+        transform = r.transform.copy()
+        if not stored.metric:
+            transform[:3, 3] /= stored.unit  # back into the entry's normalised units
+        base = record_pose(rec) if rec is not None else None
+        pose = base @ transform if base is not None and stored.metric else None
+        verified.append(VerifiedCandidate(
+            id=cid, rank_before=rank, transform=transform, pose=pose, fitness=float(r.fitness),
+            inliers=int(r.inliers), rmse=float(r.rmse), confidence=confidence_of(r.inliers, r.fitness, cal),
+            metric=stored.metric, time_ms=float(r.time_ms)))
+    verified.sort(key=lambda v: (-v.inliers, -v.fitness, v.rank_before))
+    status, confidence = decide(verified, records_by_id={r.id: r for r in records if r is not None},
+                                threshold=float(cal["threshold"]))
+    return Verdict(status, confidence, verified, (time.perf_counter() - t0) * 1e3)
+
+
+def _register_all(query: RegCloud, clouds: list[RegCloud], cfg: RegistrationConfig, workers: int):
+    if workers <= 1 or len(clouds) <= 1:
+        return verify_candidates(query, clouds, cfg)
+    # small_gicp and the k-d trees release the GIL for most of their work; the query's cached
+    # structures are built once before the threads share them
+    first = verify_candidates(query, clouds[:1], cfg)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        rest = list(pool.map(lambda c: verify_candidates(query, [c], cfg)[0], clouds[1:]))
+    return first + rest
+
+
+def decide(verified: list[VerifiedCandidate], *, records_by_id: dict[int, SubmapRecord],
+           threshold: float) -> tuple[str, float]:
+    """``matched`` when the best candidate clears the threshold and no other confident candidate
+    places the query elsewhere; ``ambiguous`` when one does; ``unknown`` below the threshold."""
+    if not verified or verified[0].confidence < threshold:
+        return "unknown", verified[0].confidence if verified else 0.0
+    best = verified[0]
+    b = records_by_id.get(best.id)
+    for other in verified[1:]:
+        if other.confidence < threshold:
+            break
+        o = records_by_id.get(other.id)
+        if b is not None and o is not None and math.dist((b.x, b.y, b.z), (o.x, o.y, o.z)) > AMBIGUOUS_DISTANCE_M:
+            return "ambiguous", best.confidence
+    return "matched", best.confidence
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, iterations: int = 50) -> tuple[float, float]:
+    """(a, b) of P(y = 1) = sigmoid(a x + b) by Newton's method with a little L2 damping."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    a, b = 0.0, 0.0
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-(a * x + b)))
+        w = p * (1 - p) + 1e-9
+        grad = np.array([np.sum((p - y) * x) + 1e-3 * a, np.sum(p - y)])
+        hess = np.array([[np.sum(w * x * x) + 1e-3, np.sum(w * x)], [np.sum(w * x), np.sum(w)]])
+        step = np.linalg.solve(hess, grad)
+        a, b = a - step[0], b - step[1]
+        if np.abs(step).max() < 1e-8:
+            break
+    return float(a), float(b)
+
+
+def threshold_for_precision(scores: np.ndarray, correct: np.ndarray, target: float) -> float | None:
+    """The smallest score whose answers at or above it are at least ``target`` precise (None: none)."""
+    order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
+    s, c = np.asarray(scores, np.float64)[order], np.asarray(correct, bool)[order]
+    precision = np.cumsum(c) / np.arange(1, len(c) + 1)
+    ok = np.nonzero(precision >= target)[0]
+    if not len(ok):
+        return None
+    # the deepest cut that still keeps the target, at a score boundary
+    last = ok[-1]
+    return float(s[last])

@@ -1,0 +1,259 @@
+"""Register two LiDAR clouds for any relative rotation, and score the result.
+
+``register(source, target)`` = features (unless given prepared clouds) -> global estimate
+(:mod:`registration.global_align`) -> fine alignment (:mod:`registration.fine_align`) ->
+fitness and RMSE. ``verify_candidates(query, candidates)`` does the same for the top-k of a
+place-recognition answer with the query's features and search structures built once.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from registration.errors import RegistrationInputError
+from registration.features import RegCloud, prepare_for_registration
+from registration.fine_align import fine_align
+from registration.global_align import estimate
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Settings of :func:`register`; the defaults are the ones measured in bench/registration.py.
+
+    Attributes:
+        voxel: voxel size in metres (every distance below defaults to a multiple of it).
+        max_range: crop radius in metres around the sensor; None keeps all points.
+        max_keypoints: points that carry FPFH descriptors (the least planar ones).
+        feature_radius: FPFH radius, metres (None: 3 voxels).
+        inlier_threshold: correspondence inlier distance, metres (None: 1.5 voxels).
+        max_matches, n_seeds, consensus, ransac_samples: see :func:`global_align.estimate`.
+        fine_method: ``"GICP"``, ``"PLANE_ICP"`` or ``"none"`` (global estimate only).
+        fine_max_distance: fine alignment's correspondence distance, metres (None: 2 voxels).
+        fine_iterations: most fine-alignment iterations.
+        fine_min_inliers: the fine step runs only when the global estimate has at least this
+            many inliers. From a wrong start GICP spends its whole iteration budget and more
+            (measured: 195 ms for an unrelated pair against 7 ms for a revisit), and no fine
+            step turns a 2-inlier guess into a verified match.
+        fitness_distance: a source point counts for the fitness when a target point is this
+            close after alignment, metres (None: 1 voxel).
+        seed: RANSAC seed; the same seed gives the same result.
+    """
+
+    voxel: float = 1.0
+    max_range: float | None = 60.0
+    max_keypoints: int = 1000
+    feature_radius: float | None = None
+    inlier_threshold: float | None = None
+    max_matches: int = 600
+    n_seeds: int = 48
+    consensus: int = 24
+    ransac_samples: int = 400
+    fine_method: str = "GICP"
+    fine_max_distance: float | None = None
+    fine_iterations: int = 20
+    fine_min_inliers: int = 5
+    fitness_distance: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.voxel > 0:
+            raise RegistrationInputError(f"voxel must be positive, got {self.voxel}")
+        if self.fine_method not in ("GICP", "PLANE_ICP", "none"):
+            raise RegistrationInputError(
+                f"fine_method must be 'GICP', 'PLANE_ICP' or 'none', got {self.fine_method!r}"
+            )
+        if self.max_keypoints < 3 or self.max_matches < 3:
+            raise RegistrationInputError("max_keypoints and max_matches must be at least 3")
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """The estimated source -> target transform and how well it holds.
+
+    Attributes:
+        transform: 4x4 float64; ``target ~ transform @ source`` (homogeneous coordinates).
+        fitness: fraction of the source's voxel points with a target point within
+            ``fitness_distance`` after alignment (0-1; overlap, not correctness alone).
+        inliers: feature correspondences consistent with ``transform`` (within
+            ``inlier_threshold``); the sharper signal for "same place or not".
+        rmse: RMS distance of the points counted in ``fitness``, metres (inf if none).
+        correspondences: mutual feature matches the global step considered.
+        time_ms: wall time of this call, with a per-stage breakdown in ``stages_ms``
+            (``features``, ``global``, ``fine``, ``score``).
+    """
+
+    transform: np.ndarray
+    fitness: float
+    inliers: int
+    rmse: float
+    correspondences: int
+    time_ms: float
+    stages_ms: dict[str, float] = field(default_factory=dict)
+
+
+def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None) -> RegCloud:
+    """:func:`prepare_for_registration` with the settings of ``config``."""
+    cfg = config or RegistrationConfig()
+    return prepare_for_registration(
+        xyz,
+        cfg.voxel,
+        max_range=cfg.max_range,
+        feature_radius=cfg.feature_radius,
+        max_keypoints=cfg.max_keypoints,
+    )
+
+
+def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str) -> RegCloud:
+    if isinstance(x, RegCloud):
+        if len(x.keypoints) < 3 or len(x) < 3:
+            raise RegistrationInputError(
+                f"{what}: a prepared cloud with {len(x.keypoints)} keypoints, at least 3 needed"
+            )
+        return x
+    try:
+        return prepare(x, cfg)
+    except RegistrationInputError as e:
+        raise RegistrationInputError(f"{what}: {e}") from None
+
+
+def _target_tree(cloud: RegCloud) -> cKDTree:
+    tree = cloud._cache.get("kdtree")
+    if tree is None:
+        tree = cKDTree(np.asarray(cloud.points, dtype=np.float64))
+        cloud._cache["kdtree"] = tree
+    return tree
+
+
+def register(
+    source: np.ndarray | RegCloud,
+    target: np.ndarray | RegCloud,
+    config: RegistrationConfig | None = None,
+) -> RegistrationResult:
+    """Estimate the rigid transform taking ``source`` onto ``target``, for any rotation.
+
+    Args:
+        source: (N, 3) or (N, 4) points in metres, or a cloud from :func:`prepare` /
+            :func:`prepare_for_registration` (e.g. a map entry's stored features).
+        target: the same kinds. Prepared clouds are reused as they are (their voxel settings
+            should match ``config``), and their search structures are cached on them.
+        config: settings; default :class:`RegistrationConfig`.
+
+    Returns:
+        A :class:`RegistrationResult`. Clouds of different places are not an error: they give a
+        low ``fitness`` and few ``inliers``.
+
+    Raises:
+        RegistrationInputError: (a ``ValueError``) bad shape, NaN or infinite coordinates, or
+            too few points after cropping and downsampling.
+    """
+    cfg = config or RegistrationConfig()
+    t0 = time.perf_counter()
+    src = _as_cloud(source, cfg, "source")
+    tgt = _as_cloud(target, cfg, "target")
+    t1 = time.perf_counter()
+    thr = cfg.inlier_threshold if cfg.inlier_threshold is not None else 1.5 * cfg.voxel
+    glob = estimate(
+        src.keypoint_xyz,
+        tgt.keypoint_xyz,
+        src.features,
+        tgt.features,
+        inlier_threshold=thr,
+        max_matches=cfg.max_matches,
+        n_seeds=cfg.n_seeds,
+        consensus=cfg.consensus,
+        ransac_samples=cfg.ransac_samples,
+        seed=cfg.seed,
+    )
+    t2 = time.perf_counter()
+    transform = glob.transform
+    if cfg.fine_method != "none" and glob.inliers >= max(3, cfg.fine_min_inliers):
+        dmax = cfg.fine_max_distance if cfg.fine_max_distance is not None else 2.0 * cfg.voxel
+        transform = fine_align(
+            src,
+            tgt,
+            transform,
+            method=cfg.fine_method,
+            max_correspondence_distance=dmax,
+            max_iterations=cfg.fine_iterations,
+        ).transform
+    t3 = time.perf_counter()
+    # Score the final transform: fitness/RMSE on all voxel points, inliers on the matches.
+    fdist = cfg.fitness_distance if cfg.fitness_distance is not None else cfg.voxel
+    pts = np.asarray(src.points, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    d, _ = _target_tree(tgt).query(pts, k=1, distance_upper_bound=fdist)
+    close = np.isfinite(d)
+    fitness = float(close.mean())
+    rmse = float(np.sqrt(np.mean(d[close] ** 2))) if close.any() else float("inf")
+    if glob.correspondences:
+        s = src.keypoint_xyz[glob.src_idx] @ transform[:3, :3].T + transform[:3, 3]
+        inliers = int((np.linalg.norm(s - tgt.keypoint_xyz[glob.tgt_idx], axis=1) < thr).sum())
+    else:
+        inliers = 0
+    t4 = time.perf_counter()
+    ms = {
+        "features": (t1 - t0) * 1e3,
+        "global": (t2 - t1) * 1e3,
+        "fine": (t3 - t2) * 1e3,
+        "score": (t4 - t3) * 1e3,
+    }
+    return RegistrationResult(
+        transform=transform,
+        fitness=fitness,
+        inliers=inliers,
+        rmse=rmse,
+        correspondences=glob.correspondences,
+        time_ms=(t4 - t0) * 1e3,
+        stages_ms=ms,
+    )
+
+
+def verify_candidates(
+    query: np.ndarray | RegCloud,
+    candidates: list[RegCloud],
+    config: RegistrationConfig | None = None,
+) -> list[RegistrationResult]:
+    """Register a query against each of a place-recognition answer's candidates.
+
+    The query's features are computed once (if raw points are given) and each candidate is
+    registered as the *source* onto the query as the *target*, so the query's k-d trees and
+    small_gicp structures are built once for all candidates; the transforms returned are then
+    inverted, so each result's ``transform`` takes **query** points into the **candidate's**
+    frame (the query's pose in the candidate frame), as ``register(query, candidate)`` would.
+    ``fitness`` is the fraction of the *candidate's* points the aligned query explains.
+
+    Args:
+        query: raw (N, 3) points or a prepared cloud.
+        candidates: prepared clouds (e.g. :meth:`RegCloud.from_compact` of stored entries).
+        config: settings; default :class:`RegistrationConfig`.
+
+    Returns:
+        One :class:`RegistrationResult` per candidate, in the candidates' order; the query's
+        feature time is included in the first result's ``time_ms``.
+    """
+    cfg = config or RegistrationConfig()
+    t0 = time.perf_counter()
+    q = _as_cloud(query, cfg, "query")
+    prep_ms = (time.perf_counter() - t0) * 1e3
+    out = []
+    for i, cand in enumerate(candidates):
+        r = register(cand, q, cfg)
+        inv = np.linalg.inv(r.transform)
+        extra = prep_ms if i == 0 else 0.0
+        stages = dict(r.stages_ms)
+        stages["features"] += extra
+        out.append(
+            RegistrationResult(
+                transform=inv,
+                fitness=r.fitness,
+                inliers=r.inliers,
+                rmse=r.rmse,
+                correspondences=r.correspondences,
+                time_ms=r.time_ms + extra,
+                stages_ms=stages,
+            )
+        )
+    return out

@@ -1,0 +1,170 @@
+"""Verified answers: stored clouds, registration re-ranking, 6-DoF poses, status, calibration."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from index.build import add_to_index, build_index, remove_from_index
+from index.calibrate import calibrate
+from index.errors import IndexError_
+from index.manifest import verify_checksums
+from index.sources import read_map
+from index.store import MapIndex
+from index.verification import (
+    fit_logistic,
+    record_pose,
+    threshold_for_precision,
+    verify,
+)
+from model.io import read_scan
+from tests.index.helpers import SHARED_DATA, HistogramEncoder, random_rotation
+
+KITTI_00 = SHARED_DATA / "kitti-mini" / "sequences" / "00"
+LIVOX = SHARED_DATA / "real" / "livox-hku1"
+
+
+def _need(path):
+    if not path.is_dir():
+        pytest.skip(f"real LiDAR data not found at {path} (the project's ../shared/data)")
+
+
+@pytest.fixture(scope="module")
+def kitti_even(tmp_path_factory):
+    """KITTI 00 frames 0, 2, 4, 6, 8 as a map (odd frames removed), and all frames' items."""
+    _need(KITTI_00)
+    out = tmp_path_factory.mktemp("verify") / "idx"
+    build_index(KITTI_00, out, HistogramEncoder(), progress=False, workers=0)
+    remove_from_index(out, [1, 3, 5, 7, 9])
+    return out, read_map(KITTI_00)[1]
+
+
+def _pose_error(estimate, truth):
+    d = np.linalg.inv(truth) @ estimate
+    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(d[:3, 3])), float(angle)
+
+
+def _turned(points, rot):
+    return points @ rot.T, np.linalg.inv(np.block([[rot, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+
+
+@pytest.mark.parametrize("rotation", ["none", "yaw180", "so3"])
+def test_an_unmapped_frame_gets_its_6dof_pose_at_any_rotation(kitti_even, rotation):
+    idx_dir, items = kitti_even
+    rot = {"none": np.eye(3), "yaw180": np.diag([-1.0, -1.0, 1.0]),
+           "so3": random_rotation(np.random.default_rng(5))}[rotation]
+    points, undo = _turned(read_scan(items[5].path, "kitti")[:, :3], rot)
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        verdict = verify(mi, points, [0, 8, 2, 6, 4])  # the descriptor order need not be right
+        truth = record_pose(read_map_record(items[5])) @ undo
+    best = verdict.candidates[0]
+    assert best.id in (4, 6) and verdict.status == "matched" and best.metric
+    metres, degrees = _pose_error(best.pose, truth)
+    assert metres < 0.2 and degrees < 1.0, (metres, degrees)
+
+
+def read_map_record(item):
+    from index.build import _record
+
+    return _record(0, item)
+
+
+def test_a_place_the_map_lacks_is_unknown(kitti_even):
+    _need(SHARED_DATA / "kitti-mini" / "sequences" / "01")
+    idx_dir, _ = kitti_even
+    other = read_scan(SHARED_DATA / "kitti-mini" / "sequences" / "01" / "velodyne" / "000005.bin", "kitti")
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        verdict = verify(mi, other[:, :3], [0, 2, 4, 6, 8])
+    assert verdict.status == "unknown" and verdict.confidence < 0.9
+
+
+def test_clouds_are_checksummed_compact_and_survive_add_and_remove(kitti_even, tmp_path):
+    idx_dir, _ = kitti_even
+    manifest = json.loads((idx_dir / "manifest.json").read_text())
+    assert any(name.startswith("clouds.") for name in manifest["files"])
+    assert not verify_checksums(idx_dir, manifest)
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        assert mi.has_clouds and mi.cloud(1) is None and mi.cloud(2) is not None
+        sizes = [sum(a.nbytes for a in mi.cloud(i).arrays.values()) for i in mi.ids()]
+    assert max(sizes) < 100_000, sizes
+    import shutil
+
+    copy = tmp_path / "idx"
+    shutil.copytree(idx_dir, copy)
+    (copy / "clouds.points_i16.npy").write_bytes(b"broken")  # checksums catch a changed cloud file
+    assert verify_checksums(copy, manifest)
+
+
+def test_benchmark_form_entries_are_verified_up_to_scale(small_map, tmp_path):
+    map_dir, _ = small_map
+    build_index(map_dir, tmp_path / "idx", HistogramEncoder(), progress=False, workers=0)
+    with MapIndex.open(tmp_path / "idx", expected_spec=None) as mi:
+        stored = mi.cloud(0)
+        assert stored is not None and not stored.metric and stored.unit > 1
+        query = np.asarray(read_scan(mi.get(0).source, "oxford")) * stored.unit
+        verdict = verify(mi, query, [0, 1])
+    assert verdict.candidates[0].id == 0 and verdict.candidates[0].pose is None  # no metric pose
+
+
+def test_add_keeps_the_stored_clouds(kitti_even, tmp_path):
+    idx_dir, _ = kitti_even
+    import shutil
+
+    copy = tmp_path / "idx"
+    shutil.copytree(idx_dir, copy)
+    _need(SHARED_DATA / "kitti-mini" / "sequences" / "01")
+    add_to_index(copy, SHARED_DATA / "kitti-mini" / "sequences" / "01", HistogramEncoder(), progress=False, workers=0)
+    with MapIndex.open(copy, expected_spec=None) as mi:
+        assert len(mi) == 15 and all(mi.cloud(i) is not None for i in mi.ids())
+
+
+def test_threshold_and_logistic_fit():
+    scores = np.array([50, 40, 30, 20, 12, 11, 10, 3, 2, 1], float)
+    correct = np.array([1, 1, 1, 1, 1, 0, 1, 0, 0, 0], bool)
+    assert threshold_for_precision(scores, correct, 1.0) == 12
+    assert threshold_for_precision(scores, correct, 0.85) == 10
+    assert threshold_for_precision(scores, ~correct, 0.99) is None
+    a, b = fit_logistic(scores, correct)
+    assert a > 0 and 1 / (1 + np.exp(-(a * 40 + b))) > 0.9 > 1 / (1 + np.exp(-(a * 2 + b)))
+
+
+def _livox_map(tmp_path, n=140):
+    _need(LIVOX)
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    poses = np.loadtxt(LIVOX / "poses.txt").reshape(-1, 3, 4)[:n]
+    with open(tmp_path / "poses.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["file", "x", "y", "z", "qw", "qx", "qy", "qz", "timestamp"])
+        from index.records import quaternion_from_matrix
+
+        for i, p in enumerate(poses):
+            w.writerow([str(LIVOX / "scans" / f"{i:06d}.pcd"), *p[:, 3], *quaternion_from_matrix(p[:, :3]), i])
+    return tmp_path
+
+
+def test_calibrate_on_real_revisits_stores_a_threshold(tmp_path):
+    map_dir = _livox_map(tmp_path / "map")
+    build_index(map_dir, tmp_path / "idx", HistogramEncoder(), progress=False, workers=2)
+    summary = calibrate(tmp_path / "idx", max_queries=40, gap=30, k=5, progress=False)
+    cal = json.loads((tmp_path / "idx" / "manifest.json").read_text())["calibration"]
+    assert cal["calibrated"] and 0 < cal["threshold"] <= 1 and cal == summary["calibration"]
+    assert summary["queries"] >= 30
+    assert summary["precision_matched"] is None or summary["precision_matched"] >= 0.9
+    with MapIndex.open(tmp_path / "idx", expected_spec=None) as mi:  # checksums still hold
+        assert mi.manifest["calibration"]["samples"] == summary["queries"]
+
+
+def test_calibrate_refuses_an_index_without_clouds(small_map, tmp_path):
+    map_dir, _ = small_map
+    build_index(map_dir, tmp_path / "idx", HistogramEncoder(), progress=False, workers=0)
+    for f in (tmp_path / "idx").glob("clouds.*"):
+        f.unlink()
+    manifest = json.loads((tmp_path / "idx" / "manifest.json").read_text())
+    manifest["files"] = {k: v for k, v in manifest["files"].items() if not k.startswith("clouds.")}
+    (tmp_path / "idx" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(IndexError_, match="no registration clouds"):
+        calibrate(tmp_path / "idx", progress=False)
