@@ -181,7 +181,7 @@ def convert_sequence(seq_dir: str | Path, out_dir: str | Path, poses: str | Path
             for k in near:
                 rel = inv @ poses_z[k]
                 clouds.append(seq.points(k) @ rel[:3, :3].T + rel[:3, 3])
-            submap = prepare(np.concatenate(clouds), PrepareConfig(crop_radius=crop_radius, seed=c))
+            submap = prepare(np.concatenate(clouds), PrepareConfig(crop_radius=crop_radius, seed=c, sampler="random"))
             write_oxford(run_dir / SUBMAP_DIR / f"{us[c]}.bin", submap)
             rows.append((int(us[c]), float(xyz[c, 1]), float(xyz[c, 0]), _yaw(poses_z[c])))
             if bar is not None:

@@ -155,7 +155,9 @@ def _simulate_run(town: Town, config: SynthConfig, seed: int, r: int, traj: Traj
         cloud = np.concatenate([cache[i] for i in window])
         cloud = cloud[np.hypot(cloud[:, 0] - x, cloud[:, 1] - y) <= config.crop_radius]
         cloud = to_frame(cloud, origin, float(traj.yaw[c]))
-        prep = PrepareConfig(crop_radius=config.crop_radius, seed=(seed * 1_000_003 + r * 10_007 + c) % 2**31)
+        # the benchmark's submap recipe, as the shipped weights were trained on it (issue 11 keeps it)
+        prep = PrepareConfig(crop_radius=config.crop_radius, seed=(seed * 1_000_003 + r * 10_007 + c) % 2**31,
+                             sampler="random")
         submap = prepare(cloud, prep)
         ts = int(traj.timestamp[c])
         write_oxford(run_dir / SUBMAP_DIR / f"{ts}.bin", submap)

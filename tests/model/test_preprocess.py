@@ -75,3 +75,83 @@ def test_real_kitti_scan(kitti_mini):
 
     out = prepare(read_scan(kitti_mini / "sequences/00/velodyne/000000.bin", "kitti"))
     assert is_benchmark_form(out)
+
+
+# --- issue 11: configuration, old manifests, gravity modes -------------------------------------
+
+OLD_MANIFEST_PREPROCESS = {  # what index manifests recorded before issue 11 (PrepareConfig().to_dict())
+    "n_points": 4096, "min_points": 1024, "crop_radius": 40.0, "ground_threshold": 0.25,
+    "ransac_iterations": 60, "voxel_size": 0.2, "sampler": "random", "seed": 0,
+}
+
+
+def test_old_manifest_dict_loads_and_keeps_its_rule():
+    """An old manifest's dict still builds a config, and it means the legacy (pre-issue-11) rule,
+    so an index built with it prepares its queries as before."""
+    from model.preprocess import _legacy_prepare
+
+    for make in (lambda d: PrepareConfig(**d), PrepareConfig.from_dict):
+        config = make(OLD_MANIFEST_PREPROCESS)
+        assert config.legacy and config.gravity == "known"
+        scan, _ = street_scan(seed=5)
+        np.testing.assert_array_equal(prepare(scan, config), _legacy_prepare(scan, config))
+    assert PrepareConfig.from_dict(PrepareConfig().to_dict()) == PrepareConfig()
+    assert not PrepareConfig().legacy and PrepareConfig().sampler == "hash"
+
+
+def test_config_errors_are_clear():
+    from model.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"unknown preprocessing keys \['colour'\]"):
+        PrepareConfig.from_dict({**OLD_MANIFEST_PREPROCESS, "colour": 1})
+    with pytest.raises(ConfigError, match="gravity must be one of known, unknown; found 'up'"):
+        PrepareConfig(gravity="up")
+    with pytest.raises(ConfigError, match="sampler must be one of"):
+        PrepareConfig(sampler="grid")
+    with pytest.raises(ConfigError, match="legacy sampler 'random'.*gravity='known'"):
+        PrepareConfig(sampler="random", gravity="unknown")
+    with pytest.raises(ConfigError, match="min_range < crop_radius"):
+        PrepareConfig(min_range=50.0)
+
+
+def test_crop_is_a_3d_range_shell():
+    scan, _ = street_scan(seed=2)
+    tall = np.array([[0.0, 0.0, 45.0], [1.0, 0.0, 0.5]])  # above the sensor beyond 40 m; at 1.1 m
+    from model.preprocess import _crop_shell
+
+    kept = _crop_shell(np.concatenate([scan, tall]), 2.0, 40.0)
+    r = np.linalg.norm(kept, axis=1)
+    assert r.min() >= 2.0 and r.max() <= 40.0
+    assert not np.any(np.all(np.isclose(kept, tall[0]), axis=1))
+
+
+def test_gravity_unknown_removes_the_ground_of_a_tilted_scan():
+    from model.preprocess import fit_ground_plane, remove_ground
+    from model.rotation import random_so3
+
+    scan, ground = street_scan(tilt=0.05)
+    rotation = random_so3(np.random.default_rng(4))
+    config = PrepareConfig(gravity="unknown")
+    normal, offset = fit_ground_plane(scan @ rotation.T, config)
+    assert offset > 0  # the sensor's side is up
+    assert np.median(np.abs((ground @ rotation.T) @ normal + offset)) < 0.05
+    kept = remove_ground(scan @ rotation.T, config)
+    assert (np.abs(kept @ normal + offset) < 0.1).mean() < 0.01
+
+
+def test_gravity_unknown_keeps_a_far_or_small_plane():
+    """A drone 30 m above the ground: the largest plane is not near the sensor, nothing is removed."""
+    from model.preprocess import remove_ground
+
+    scan, _ = street_scan()
+    high = scan - [0.0, 0.0, 30.0]
+    assert len(remove_ground(high, PrepareConfig(gravity="unknown"))) == len(high)
+    assert len(remove_ground(high, PrepareConfig(gravity="unknown", ground_max_distance=40.0))) < len(high)
+
+
+def test_hash_and_farthest_samplers_give_benchmark_form():
+    scan, _ = street_scan(seed=6)
+    for config in (PrepareConfig(), PrepareConfig(sampler="farthest"), PrepareConfig(gravity="unknown")):
+        out = prepare(scan, config)
+        assert is_benchmark_form(out)
+        np.testing.assert_allclose(out, prepare(scan[::-1].copy(), config), atol=1e-12)  # point order: no effect
