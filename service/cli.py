@@ -74,10 +74,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _check(settings) -> int:
-    from service.app import _load_encoder, _open_index
+    from service.runtime import load_encoder, open_index
 
-    encoder = _load_encoder(settings.weights)
-    index = _open_index(settings.index_dir, encoder)
+    encoder = load_encoder(settings.weights)
+    index = open_index(settings.index_dir, encoder)
     info = index.info()
     print(f"ok: index {index.index_id} at {settings.index_dir} ({info.get('count')} submaps, "
           f"{info.get('kind')}), weights {encoder.weights_digest[:12]}")

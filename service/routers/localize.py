@@ -1,0 +1,131 @@
+"""``POST /localize`` and ``POST /localize/batch``: scans in, the places they were taken out."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Query, Request
+
+from model.errors import RprError
+from model.spec import DESCRIPTOR_SPEC
+from service.batcher import BatchResult
+from service.errors import BadRequestError, NotReadyError
+from service.logs import request_id_var
+from service.routers.common import ERRORS, to_submap
+from service.runtime import (
+    BatcherDep,
+    EncoderDep,
+    IndexDep,
+    MetricsDep,
+    RuntimeDep,
+    SettingsDep,
+)
+from service.scans import PreparedScan, name_error, prepare_scan, read_scans
+from service.schemas import Answer, BatchLocalization, Localization, Match, Timings
+
+router = APIRouter()
+
+_SCAN_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {"schema": {"type": "object", "properties": {
+                "scan": {"type": "string", "format": "binary"}}}},
+        },
+    }
+}
+_BATCH_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {"type": "object", "properties": {
+            "scans": {"type": "array", "items": {"type": "string", "format": "binary"}}}}}},
+    }
+}
+
+_FMT = Query("kitti", alias="format", description="kitti, oxford, npy, pcd or ply")
+_TOP_K = Query(5, ge=1, le=100, description="matches to return")
+_PRE = Query(False, description="the scan is already in benchmark form (4096 points, unit ball)")
+
+
+def search(index: Any, descriptors: np.ndarray, k: int) -> tuple[list[list[Match]], float]:
+    """Top-k matches per descriptor, and the milliseconds it took (CPU work: run it off the loop)."""
+    t0 = time.perf_counter()
+    if len(index) == 0:
+        raise NotReadyError(f"index {index.index_id} holds no submaps; rebuild it with a map")
+    scores, ids = index.search(descriptors, min(k, len(index)))
+    out = []
+    for row_scores, row_ids in zip(scores, ids, strict=True):
+        keep = [(float(sc), int(i)) for sc, i in zip(row_scores, row_ids, strict=True) if i >= 0]
+        records = index.metadata([i for _, i in keep])
+        out.append([Match(**to_submap(r).model_dump(), rank=rank, score=sc,
+                          distance=float(DESCRIPTOR_SPEC.distance_from_score(sc)))
+                    for rank, ((sc, _), r) in enumerate(zip(keep, records, strict=True), start=1)
+                    if r is not None])
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def _localization(matches: list[Match], scan: PreparedScan, batch: BatchResult, search_ms: float,
+                  total_ms: float, index: Any, encoder: Any) -> Localization:
+    best = matches[0]
+    return Localization(
+        answer=Answer(submap_id=best.id, score=best.score, position=best.position,
+                      orientation=best.orientation),
+        matches=matches, points=scan.points, batch_size=batch.batch_size,
+        timings_ms=Timings(parse=scan.parse_ms, preprocess=scan.preprocess_ms, queue=batch.wait_ms,
+                           encode=batch.encode_ms, search=search_ms, total=total_ms),
+        index_id=index.index_id, weights_digest=encoder.weights_digest,
+        request_id=request_id_var.get())
+
+
+# The index comes first among the dependencies: it checks that the whole service is ready.
+
+@router.post("/localize", response_model=Localization, responses=ERRORS, openapi_extra=_SCAN_BODY,
+             summary="Where was this scan taken?")
+async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encoder: EncoderDep,
+                   rt: RuntimeDep, settings: SettingsDep, metrics: MetricsDep,
+                   fmt: str = _FMT, top_k: int = _TOP_K, preprocessed: bool = _PRE) -> Localization:
+    t0 = time.perf_counter()
+    scans = await read_scans(request, settings.max_body_bytes, max_files=1)
+    scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points)
+    batch = await batcher.submit(scan.cloud[None])
+    [matches], search_ms = await rt.run(search, index, batch.descriptors, top_k)
+    metrics.search.observe(search_ms / 1e3)
+    return _localization(matches, scan, batch, search_ms, (time.perf_counter() - t0) * 1e3,
+                         index, encoder)
+
+
+@router.post("/localize/batch", response_model=BatchLocalization, responses=ERRORS,
+             openapi_extra=_BATCH_BODY, summary="Several scans in one request, one encoder batch")
+async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
+                         encoder: EncoderDep, rt: RuntimeDep, settings: SettingsDep,
+                         metrics: MetricsDep, fmt: str = _FMT, top_k: int = _TOP_K,
+                         preprocessed: bool = _PRE) -> BatchLocalization:
+    t0 = time.perf_counter()
+    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+        raise BadRequestError("/localize/batch expects a multipart form with one file per scan")
+    scans = await read_scans(request, settings.max_body_bytes, max_files=settings.max_batch_files)
+
+    async def one(pos: int, name: str, data: bytes) -> PreparedScan:
+        try:
+            return await rt.run(prepare_scan, data, fmt, preprocessed, settings.max_points)
+        except RprError as exc:
+            raise name_error(exc, name, pos) from None
+
+    prepared = await asyncio.gather(*(one(i, n, d) for i, (n, d) in enumerate(scans)))
+    batch = await batcher.submit(np.stack([p.cloud for p in prepared]))
+    rows, search_ms = await rt.run(search, index, batch.descriptors, top_k)
+    metrics.search.observe(search_ms / 1e3)
+    total = (time.perf_counter() - t0) * 1e3
+    results = [_localization(m, p, batch, search_ms, total, index, encoder)
+               for m, p in zip(rows, prepared, strict=True)]
+    return BatchLocalization(
+        results=results,
+        timings_ms=Timings(parse=sum(p.parse_ms for p in prepared),
+                           preprocess=sum(p.preprocess_ms for p in prepared), queue=batch.wait_ms,
+                           encode=batch.encode_ms, search=search_ms, total=total),
+        index_id=index.index_id, weights_digest=encoder.weights_digest,
+        request_id=request_id_var.get())
