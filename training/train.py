@@ -3,19 +3,28 @@
 Triplet margin loss on descriptor distances with batch-hard mining inside batches built from
 positive pairs; dynamic batch sizing (start at 16, grow by 40% after an epoch whose share of
 active triplets fell below 70%, up to 96); RAdam with a step learning-rate schedule; random
-jitter, translation, point removal and erasing. Checkpoints carry optimizer, schedule, batch
-size and random state, so ``--resume`` continues where a run stopped (Ctrl-C saves first).
+jitter, translation, point removal and erasing. :class:`Trainer` holds a run (step, epoch,
+checkpoints); :func:`train` is the one-call form. Checkpoints carry optimizer, schedule, batch
+size, random state and the step within the epoch, so ``--resume`` continues at the next step
+where a run stopped (Ctrl-C and SIGTERM stop after the step in progress and save first).
 The same entry point runs under ``torchrun`` with DistributedDataParallel (gloo on CPU,
-NCCL on GPUs): each process trains on its share of every batch's pairs.
+NCCL on GPUs): each process trains on its share of every batch's pairs, and all processes
+agree after each step whether to stop (rank 0's clock decides the wall-clock budget).
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import dataclasses
+import hashlib
 import json
 import logging
 import os
+import signal
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -307,20 +316,28 @@ def next_batch_size(current: int, active_share: float, cfg: OptimConfig) -> int:
 
 
 class _Distributed:
-    """Rank and world size, from torchrun's environment; a no-op outside it."""
+    """Rank and world size, from torchrun's environment; a no-op outside it.
+
+    A process group that is already initialised (by a caller) is used and left open; one made
+    here is closed by :meth:`close`.
+    """
 
     def __init__(self):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.enabled = self.world > 1
+        self.owned = False
         if self.enabled and not dist.is_initialized():
             backend = "nccl" if torch.cuda.is_available() else "gloo"
             dist.init_process_group(backend)
+            self.owned = True
+        nccl = self.enabled and dist.get_backend() == "nccl"
+        self.device = torch.device("cuda", torch.cuda.current_device()) if nccl else torch.device("cpu")
 
     def sum(self, values: list[float]) -> list[float]:
         if not self.enabled:
             return values
-        t = torch.tensor(values, dtype=torch.float64)
+        t = torch.tensor(values, dtype=torch.float64, device=self.device)
         dist.all_reduce(t)
         return t.tolist()
 
@@ -329,7 +346,7 @@ class _Distributed:
             dist.barrier()
 
     def close(self) -> None:
-        if self.enabled and dist.is_initialized():
+        if self.enabled and self.owned and dist.is_initialized():
             dist.destroy_process_group()
 
 
@@ -361,135 +378,368 @@ def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, .
     return out
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_steps: int = 0) -> dict:
-    """Train, checkpointing every epoch into ``cfg.out_dir``; returns a summary.
+def build_model(cfg: TrainConfig) -> torch.nn.Module:
+    """The network ``cfg.model`` names, initialised from torch's current random state."""
+    if cfg.model == "rprnet":
+        return RPRNet(cfg.network)
+    from training.baselines.pointnetvlad import PointNetVLAD
+
+    return PointNetVLAD()
+
+
+def _zero_totals() -> dict:
+    return {"loss": 0.0, "triplets": 0, "active": 0, "clouds": 0, "steps": 0}
+
+
+def _batches_digest(batches: list[list[int]]) -> str:
+    return hashlib.sha256(json.dumps(batches).encode()).hexdigest()[:16]
+
+
+# why a run stopped before its last epoch; the summary's ``stop``
+STOP_MAX_STEPS, STOP_BUDGET, STOP_INTERRUPTED = "max_steps", "budget", "interrupted"
+
+
+class Trainer:
+    """One training run: its network, optimizer, schedule, data and position.
+
+    The position (``state``) is the number of finished epochs (``epoch``), optimizer steps in
+    all (``step``) and steps done within the current epoch (``epoch_step``), with that epoch's
+    running sums (``epoch_totals``), its batch size and the wall-clock time trained. An epoch's
+    batch order is a function of ``(optim.seed, epoch, batch_size)`` and a step's augmentation
+    draws one of ``(optim.seed, epoch, epoch_step, rank)``, so a checkpoint taken anywhere, also
+    mid-epoch, resumes at the next step and trains the same batches, with the same
+    augmentation, as an uninterrupted run would have.
+
+    Stops (``max_steps``, the wall-clock budget, SIGINT/SIGTERM) are agreed by all processes of
+    a DistributedDataParallel run after every step: one ``all_reduce`` carries the step's
+    sums, every process's "a signal came" flag and rank 0's "the budget is spent" flag (only
+    rank 0's clock counts), so all ranks stop after the same step. A first Ctrl-C or SIGTERM
+    stops after the step in progress (with a checkpoint); a second one interrupts at once and
+    saves what there is.
+
+    Typical use::
+
+        trainer = Trainer.from_config(cfg)
+        trainer.resume()                 # out_dir/last.pt, if there is one
+        summary = trainer.fit()
+        trainer.close()
 
     Args:
-        resume: continue from ``out_dir/last.pt`` (weights, optimizer, schedule, batch size).
-        max_steps: stop after this many optimizer steps in total (0: no limit), for tests.
+        clock: seconds, for the wall-clock budget (``optim.max_wall_minutes``); tests pass a
+            fake one.
     """
-    from tqdm import tqdm
 
-    ddp = _Distributed()
-    out = Path(cfg.out_dir)
-    if ddp.rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-    ts = training_set(cfg.data)
-    torch.manual_seed(cfg.optim.seed)
-    if cfg.model == "rprnet":
-        model = RPRNet(cfg.network)
-    else:
-        from training.baselines.pointnetvlad import PointNetVLAD
+    def __init__(self, cfg: TrainConfig, model: torch.nn.Module, ts: TrainingSet, *,
+                 ddp: _Distributed | None = None, progress: bool = False,
+                 clock: Callable[[], float] = time.perf_counter):
+        self.cfg = cfg
+        self.model = model
+        self.ts = ts
+        self.ddp = ddp or _Distributed()
+        self.progress = progress
+        self.clock = clock
+        self.out = Path(cfg.out_dir)
+        o = cfg.optim
+        self.optimizer = torch.optim.RAdam(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(o.lr_milestones), o.lr_gamma)
+        self.state: dict = self._fresh_state()
+        self.net: torch.nn.Module = model
+        if self.ddp.enabled:
+            self.net = torch.nn.parallel.DistributedDataParallel(model)
+        model.train()
+        self.max_steps = 0
+        self.stop_reason: str | None = None
+        self._signalled = False
+        self._t_start = clock()
+        self._batches: tuple[tuple[int, int], list[list[int]]] | None = None
 
-        model = PointNetVLAD()
-    optimizer = torch.optim.RAdam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.optim.lr_milestones), cfg.optim.lr_gamma)
-    state = {"epoch": 0, "step": 0, "batch_size": cfg.optim.batch_size, "best": -1.0, "wall_s": 0.0}
-    last = out / "last.pt"
-    if resume and last.is_file():
-        ckpt = load_checkpoint(last)
-        model.load_state_dict(ckpt["state_dict"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        state.update(ckpt["train_state"])
-        log.info("resumed from %s at epoch %d, step %d", last, state["epoch"], state["step"])
-    elif resume:
-        log.warning("--resume given but %s does not exist: starting afresh", last)
-    net: torch.nn.Module = model
-    if ddp.enabled:
-        net = torch.nn.parallel.DistributedDataParallel(model)
-    model.train()
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, *, progress: bool = False,
+                    clock: Callable[[], float] = time.perf_counter) -> Trainer:
+        """Joins torchrun's process group (if any), reads the training set, seeds and builds the network.
 
-    def save(name: str, extra_meta: dict | None = None) -> None:
-        if ddp.rank != 0:
-            return
-        meta = {"train_config": cfg.to_dict(), "train_state": dict(state), **(extra_meta or {})}
-        save_checkpoint(out / name, model, meta=meta,
-                        extra={"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                               "train_state": dict(state)})
-
-    log_path = out / "log.jsonl"
-    summary: dict = {"epochs": [], "out_dir": str(out)}
-    t_start = time.perf_counter() - state["wall_s"]
-    n_batches = cfg.optim.batches_per_epoch
-    try:
-        while state["epoch"] < cfg.optim.epochs:
-            epoch = state["epoch"]
-            rng = np.random.default_rng([cfg.optim.seed, epoch])
-            bs = state["batch_size"]
-            batches = pair_batches(ts, bs, n_batches or max(1, len(ts) // bs), rng)
-            aug_rng = np.random.default_rng([cfg.optim.seed, epoch, ddp.rank])
-            totals = {"loss": 0.0, "triplets": 0, "active": 0, "clouds": 0, "steps": 0}
-            bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.optim.epochs}", disable=not progress or ddp.rank != 0,
-                       unit="batch", dynamic_ncols=True)
-            t_epoch = time.perf_counter()
-            for batch in bar:
-                local = _share(batch, ddp)
-                clouds = np.stack([augment(c, aug_rng, cfg.augment) for c in _load_clouds([ts.paths[i] for i in local])])
-                if isinstance(model, RPRNet):
-                    desc = net(torch.from_numpy(clouds), model.geometry(clouds))
-                else:
-                    desc = net(torch.from_numpy(clouds).float())
-                pos, neg = batch_masks(ts, local)
-                loss, stats = batch_hard_triplet_loss(desc, pos, neg, cfg.optim.margin)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                state["step"] += 1
-                totals["loss"] += float(loss.detach()) * stats["triplets"]
-                totals["triplets"] += stats["triplets"]
-                totals["active"] += stats["active"]
-                totals["clouds"] += len(local)
-                totals["steps"] += 1
-                share = totals["active"] / max(1, totals["triplets"])
-                bar.set_postfix(loss=f"{totals['loss'] / max(1, totals['triplets']):.3f}", active=f"{share:.0%}",
-                                bs=bs, cps=f"{totals['clouds'] / (time.perf_counter() - t_epoch):.1f}")
-                if max_steps and state["step"] >= max_steps:
-                    break
-                if cfg.optim.max_wall_minutes and time.perf_counter() - t_start > 60 * cfg.optim.max_wall_minutes:
-                    break
-            loss_sum, trip, active, clouds_n = ddp.sum([totals["loss"], totals["triplets"], totals["active"],
-                                                        totals["clouds"]])
-            active_share = active / max(1, trip)
-            scheduler.step()
-            state["epoch"] = epoch + 1
-            state["batch_size"] = next_batch_size(bs, active_share, cfg.optim)
-            state["wall_s"] = time.perf_counter() - t_start
-            record = {"epoch": epoch + 1, "step": state["step"], "loss": loss_sum / max(1, trip),
-                      "active_share": active_share, "batch_size": bs, "next_batch_size": state["batch_size"],
-                      "clouds_per_s": clouds_n / (time.perf_counter() - t_epoch), "lr": scheduler.get_last_lr()[0],
-                      "wall_s": round(state["wall_s"], 1)}
-            val_dir = cfg.data.val_dir or cfg.data.dir
-            if ddp.rank == 0 and cfg.optim.val_every and (epoch + 1) % cfg.optim.val_every == 0:
-                record["val"] = validate(model, val_dir)
-                score = record["val"]["none"]["recall_at_1pct"]
-                if score > state["best"]:
-                    state["best"] = score
-                    save("best.pt", {"val": record["val"]})
-            summary["epochs"].append(record)
+        Raises:
+            ConfigError, DatasetError: as :func:`training_set`, before anything is written.
+        """
+        ddp = _Distributed()
+        try:
             if ddp.rank == 0:
-                with log_path.open("a") as f:
-                    f.write(json.dumps(record) + "\n")
-                log.info("epoch %d: %s", epoch + 1, json.dumps(record))
-            save("last.pt")
-            ddp.barrier()
-            if max_steps and state["step"] >= max_steps:
-                break
-            if cfg.optim.max_wall_minutes and state["wall_s"] > 60 * cfg.optim.max_wall_minutes:
-                log.info("wall-clock budget of %.0f min reached after epoch %d", cfg.optim.max_wall_minutes,
-                         state["epoch"])
-                summary["budget_reached"] = True
-                break
-    except KeyboardInterrupt:
-        state["wall_s"] = time.perf_counter() - t_start
-        save("last.pt")
-        log.warning("interrupted: saved %s (epoch %d, step %d); continue with --resume", last,
-                    state["epoch"], state["step"])
-        summary["interrupted"] = True
+                Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
+            ts = training_set(cfg.data)
+            torch.manual_seed(cfg.optim.seed)
+            model = build_model(cfg)
+        except BaseException:
+            ddp.close()
+            raise
+        return cls(cfg, model, ts, ddp=ddp, progress=progress, clock=clock)
+
+    def _fresh_state(self) -> dict:
+        return {"epoch": 0, "step": 0, "epoch_step": 0, "batch_size": self.cfg.optim.batch_size, "best": -1.0,
+                "wall_s": 0.0, "epoch_totals": _zero_totals()}
+
+    # ------------------------------------------------------------------ data of an epoch
+
+    def epoch_batches(self) -> list[list[int]]:
+        """The current epoch's global batches, in order (seeded by ``(optim.seed, epoch)``)."""
+        key = (self.state["epoch"], self.state["batch_size"])
+        if self._batches is None or self._batches[0] != key:
+            epoch, bs = key
+            rng = np.random.default_rng([self.cfg.optim.seed, epoch])
+            n = self.cfg.optim.batches_per_epoch or max(1, len(self.ts) // bs)
+            self._batches = (key, pair_batches(self.ts, bs, n, rng))
+        return self._batches[1]
+
+    def _batch_order(self) -> dict:
+        """What rebuilds the current epoch's batch order, and a digest to check it by."""
+        batches = self.epoch_batches()
+        return {"seed": [self.cfg.optim.seed, self.state["epoch"]], "batch_size": self.state["batch_size"],
+                "n_batches": len(batches), "digest": _batches_digest(batches)}
+
+    # ------------------------------------------------------------------ step, epoch, fit
+
+    def step(self, batch: list[int]) -> dict:
+        """One optimizer step on a global batch at the current position; advances the position.
+
+        This process trains on its share of the batch's pairs, with augmentation drawn from
+        ``(optim.seed, epoch, epoch_step, rank)``. Returns this process's figures: ``step``
+        (after this one), ``loss``, ``triplets``, ``active`` and ``clouds``.
+        """
+        cfg, s = self.cfg, self.state
+        aug_rng = np.random.default_rng([cfg.optim.seed, s["epoch"], s["epoch_step"], self.ddp.rank])
+        local = _share(batch, self.ddp)
+        clouds = np.stack([augment(c, aug_rng, cfg.augment) for c in _load_clouds([self.ts.paths[i] for i in local])])
+        if isinstance(self.model, RPRNet):
+            desc = self.net(torch.from_numpy(clouds), self.model.geometry(clouds))
+        else:
+            desc = self.net(torch.from_numpy(clouds).float())
+        pos, neg = batch_masks(self.ts, local)
+        loss, stats = batch_hard_triplet_loss(desc, pos, neg, cfg.optim.margin)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        s["step"] += 1
+        s["epoch_step"] += 1
+        return {"step": s["step"], "loss": float(loss.detach()), "triplets": stats["triplets"],
+                "active": stats["active"], "clouds": len(local)}
+
+    def request_stop(self) -> None:
+        """Stop after the step in progress, with a checkpoint (what SIGINT and SIGTERM do)."""
+        self._signalled = True
+
+    def _agree(self, metrics: dict | None) -> tuple[dict, str | None]:
+        """Sum a step's figures over all processes and agree whether to stop now.
+
+        One collective: every rank adds its "signalled" flag, rank 0 alone its "budget spent"
+        flag, so each rank gets the same answer whatever its own clock says.
+        """
+        budget = self.cfg.optim.max_wall_minutes
+        spent = self.ddp.rank == 0 and budget > 0 and self.clock() - self._t_start > 60 * budget
+        m = metrics or {}
+        signalled, over, loss, triplets, active, clouds = self.ddp.sum(
+            [float(self._signalled), float(spent), m.get("loss", 0.0) * m.get("triplets", 0),
+             float(m.get("triplets", 0)), float(m.get("active", 0)), float(m.get("clouds", 0))])
+        reason = None
+        if signalled:
+            reason = STOP_INTERRUPTED
+        elif over:
+            reason = STOP_BUDGET
+        elif self.max_steps and self.state["step"] >= self.max_steps:
+            reason = STOP_MAX_STEPS
+        return {"loss": loss, "triplets": int(triplets), "active": int(active), "clouds": int(clouds)}, reason
+
+    def epoch(self) -> dict | None:
+        """Train the rest of the current epoch, from the step the trainer stands at.
+
+        Returns the epoch's record (also appended to ``log.jsonl``; ``last.pt`` and, after a
+        validation that improved, ``best.pt`` are saved), or None when a stop came before the
+        epoch's last step: then ``last.pt`` holds the position and :attr:`stop_reason` says why.
+        """
+        from tqdm import tqdm
+
+        batches = self.epoch_batches()
+        s = self.state
+        totals = s["epoch_totals"]
+        epoch, bs = s["epoch"], s["batch_size"]
+        t_epoch, clouds_here = time.perf_counter(), 0
+        bar = tqdm(total=len(batches), initial=s["epoch_step"], desc=f"epoch {epoch + 1}/{self.cfg.optim.epochs}",
+                   disable=not self.progress or self.ddp.rank != 0, unit="batch", dynamic_ncols=True)
+        try:
+            while s["epoch_step"] < len(batches):
+                summed, reason = self._agree(self.step(batches[s["epoch_step"]]))
+                for k in ("loss", "triplets", "active", "clouds"):
+                    totals[k] += summed[k]
+                totals["steps"] += 1
+                clouds_here += summed["clouds"]
+                bar.update(1)
+                bar.set_postfix(loss=f"{totals['loss'] / max(1, totals['triplets']):.3f}",
+                                active=f"{totals['active'] / max(1, totals['triplets']):.0%}", bs=bs,
+                                cps=f"{clouds_here / (time.perf_counter() - t_epoch):.1f}")
+                if reason:
+                    self.stop_reason = reason
+                    break
+        finally:
+            bar.close()
+        if s["epoch_step"] < len(batches):  # stopped within the epoch: keep the position
+            s["wall_s"] = self.clock() - self._t_start
+            self.save_checkpoint("last.pt")
+            self.ddp.barrier()
+            return None
+        active_share = totals["active"] / max(1, totals["triplets"])
+        self.scheduler.step()
+        s.update(epoch=epoch + 1, epoch_step=0, epoch_totals=_zero_totals(), wall_s=self.clock() - self._t_start,
+                 batch_size=next_batch_size(bs, active_share, self.cfg.optim))
+        record = {"epoch": epoch + 1, "step": s["step"], "loss": totals["loss"] / max(1, totals["triplets"]),
+                  "active_share": active_share, "batch_size": bs, "next_batch_size": s["batch_size"],
+                  "clouds_per_s": clouds_here / (time.perf_counter() - t_epoch),
+                  "lr": self.scheduler.get_last_lr()[0], "wall_s": round(s["wall_s"], 1)}
+        o = self.cfg.optim
+        if self.ddp.rank == 0 and o.val_every and (epoch + 1) % o.val_every == 0:
+            record["val"] = validate(self.model, self.cfg.data.val_dir or self.cfg.data.dir)
+            score = record["val"]["none"]["recall_at_1pct"]
+            if score > s["best"]:
+                s["best"] = score
+                self.save_checkpoint("best.pt", {"val": record["val"]})
+        if self.ddp.rank == 0:
+            with (self.out / "log.jsonl").open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            log.info("epoch %d: %s", epoch + 1, json.dumps(record))
+        self.save_checkpoint("last.pt")
+        self.ddp.barrier()
+        return record
+
+    def fit(self, max_steps: int = 0) -> dict:
+        """Train to ``optim.epochs`` or a stop; returns the summary :func:`train` returns.
+
+        Args:
+            max_steps: stop once ``state["step"]`` reaches this (0: no limit); within an epoch
+                the position is checkpointed and a resume continues from it.
+        """
+        self.max_steps, self.stop_reason, self._signalled = max_steps, None, False
+        summary: dict = {"epochs": [], "out_dir": str(self.out)}
+        with self._stop_signals():
+            try:
+                while self.state["epoch"] < self.cfg.optim.epochs:
+                    if max_steps and self.state["step"] >= max_steps:
+                        self.stop_reason = STOP_MAX_STEPS
+                        break
+                    record = self.epoch()
+                    if record is None:
+                        break
+                    summary["epochs"].append(record)
+                    if self.stop_reason is None:  # the budget may have run out in validation
+                        _, self.stop_reason = self._agree(None)
+                    if self.stop_reason:
+                        break
+            except KeyboardInterrupt:  # a second signal: save the position as it stands
+                self.state["wall_s"] = self.clock() - self._t_start
+                self.save_checkpoint("last.pt")
+                self.stop_reason = STOP_INTERRUPTED
+        s = self.state
+        where = f"epoch {s['epoch'] + 1}, step {s['epoch_step']} of it" if s["epoch_step"] else f"after epoch {s['epoch']}"
+        if self.stop_reason == STOP_BUDGET:
+            log.info("wall-clock budget of %.0f min reached (%s, step %d)", self.cfg.optim.max_wall_minutes,
+                     where, s["step"])
+            summary["budget_reached"] = True
+        elif self.stop_reason == STOP_INTERRUPTED:
+            log.warning("interrupted: saved %s (%s, step %d); continue with --resume", self.out / "last.pt",
+                        where, s["step"])
+            summary["interrupted"] = True
+        summary.update(state=copy.deepcopy(s), stop=self.stop_reason,
+                       weights_digest=state_digest(self.model.state_dict()))
+        return summary
+
+    @contextlib.contextmanager
+    def _stop_signals(self):
+        """SIGINT/SIGTERM: the first asks for a stop after the step, a second interrupts."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum, frame):
+            if self._signalled:
+                raise KeyboardInterrupt
+            self._signalled = True
+
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        for sig in previous:
+            signal.signal(sig, handler)
+        try:
+            yield
+        finally:
+            for sig, h in previous.items():
+                signal.signal(sig, h if h is not None else signal.SIG_DFL)
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def save_checkpoint(self, name: str, extra_meta: dict | None = None) -> Path | None:
+        """Write ``out_dir/name`` (rank 0 only; no collective): weights, optimizer, schedule,
+        position, what rebuilds the epoch's batch order, torch's random state. Returns its path
+        (None on other ranks)."""
+        if self.ddp.rank != 0:
+            return None
+        state = copy.deepcopy(self.state)
+        state["batch_order"] = self._batch_order()
+        meta = {"train_config": self.cfg.to_dict(), "train_state": state, **(extra_meta or {})}
+        path = self.out / name
+        save_checkpoint(path, self.model, meta=meta,
+                        extra={"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                               "train_state": state, "torch_rng": torch.get_rng_state()})
+        return path
+
+    def load_checkpoint(self, path: str | Path) -> None:
+        """Continue from a checkpoint of :meth:`save_checkpoint` (older ones: at their epoch's start)."""
+        ckpt = load_checkpoint(path)
+        self.model.load_state_dict(ckpt["state_dict"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        state = self._fresh_state()
+        state.update({k: v for k, v in ckpt["train_state"].items() if k != "batch_order"})
+        self.state = state
+        if "torch_rng" in ckpt:
+            torch.set_rng_state(ckpt["torch_rng"])
+        self._t_start = self.clock() - state["wall_s"]
+        saved = ckpt["train_state"].get("batch_order")
+        if state["epoch_step"] and saved and saved.get("digest") != self._batch_order()["digest"]:
+            log.warning("%s: the training set or its seed changed since the checkpoint; epoch %d continues at "
+                        "step %d with a different batch order", path, state["epoch"] + 1, state["epoch_step"])
+
+    def resume(self) -> bool:
+        """Load ``out_dir/last.pt`` if it exists (True), else warn and keep the fresh start."""
+        last = self.out / "last.pt"
+        if not last.is_file():
+            log.warning("--resume given but %s does not exist: starting afresh", last)
+            return False
+        self.load_checkpoint(last)
+        s = self.state
+        log.info("resumed from %s at epoch %d (step %d of it), step %d", last, s["epoch"] + 1, s["epoch_step"],
+                 s["step"])
+        return True
+
+    def close(self) -> None:
+        """Leave the process group if this trainer joined it."""
+        self.ddp.close()
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, max_steps: int = 0) -> dict:
+    """Train, checkpointing every epoch (and on a stop within one) into ``cfg.out_dir``; returns a summary.
+
+    Args:
+        resume: continue from ``out_dir/last.pt`` (weights, optimizer, schedule, batch size and
+            the step within the epoch).
+        max_steps: stop after this many optimizer steps in total (0: no limit), for tests.
+
+    Returns:
+        ``epochs`` (this call's epoch records), ``out_dir``, ``state`` (the position),
+        ``weights_digest``, ``stop`` (None, ``max_steps``, ``budget`` or ``interrupted``) and,
+        as before, ``budget_reached`` / ``interrupted`` when true.
+    """
+    trainer = Trainer.from_config(cfg, progress=progress)
+    try:
+        if resume:
+            trainer.resume()
+        return trainer.fit(max_steps=max_steps)
     finally:
-        ddp.close()
-    summary.update(state=state, weights_digest=state_digest(model.state_dict()))
-    return summary
+        trainer.close()
 
 
 def _share(batch: list[int], ddp: _Distributed) -> list[int]:
