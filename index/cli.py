@@ -264,7 +264,8 @@ def _query(args) -> int:
                              calibration=idx.manifest.get("calibration"))
             score_of = {r.id: s for s, r in hits}
             rec_of = {r.id: r for _, r in hits}
-            hits = [(score_of[v.id], rec_of[v.id]) for v in verdict.candidates][:args.k]
+            verified = [(score_of[v.id], rec_of[v.id]) for v in verdict.candidates]
+            hits = (verified + [h for h in hits if h[1].id not in {v.id for v in verdict.candidates}])[:args.k]
         else:
             hits = hits[:args.k]
     if args.json:
@@ -277,6 +278,10 @@ def _query(args) -> int:
                        fitness=None if best is None else best.fitness, inliers=None if best is None else best.inliers)
         print(json.dumps(out, indent=2))
         return 0
+    print(f"{'rank':>4} {'id':>7} {'score':>7} {'run':<12} {'timestamp':>17} {'x':>10} {'y':>10} {'z':>8} {'yaw':>7}")
+    for n, (s, r) in enumerate(hits):
+        yaw = "" if r.yaw is None else f"{r.yaw:7.3f}"
+        print(f"{n + 1:>4} {r.id:>7} {s:7.4f} {r.run:<12} {r.timestamp:>17} {r.x:10.2f} {r.y:10.2f} {r.z:8.2f} {yaw:>7}")
     if verdict is not None:
         best = verdict.candidates[0] if verdict.candidates else None
         print(f"status {verdict.status}, confidence {verdict.confidence:.3f}, verified {len(verdict.candidates)} "
@@ -287,10 +292,6 @@ def _query(args) -> int:
                   f"{best.inliers} inliers, fitness {best.fitness:.2f})")
     elif not args.no_verify:
         print("(this index stores no registration clouds: descriptor ranking only; rebuild it to verify)")
-    print(f"{'rank':>4} {'id':>7} {'score':>7} {'run':<12} {'timestamp':>17} {'x':>10} {'y':>10} {'z':>8} {'yaw':>7}")
-    for n, (s, r) in enumerate(hits):
-        yaw = "" if r.yaw is None else f"{r.yaw:7.3f}"
-        print(f"{n + 1:>4} {r.id:>7} {s:7.4f} {r.run:<12} {r.timestamp:>17} {r.x:10.2f} {r.y:10.2f} {r.z:8.2f} {yaw:>7}")
     return 0
 
 

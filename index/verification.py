@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from index.records import SubmapRecord
-from registration import RegCloud, RegistrationConfig, verify_candidates
+from registration import RegCloud, RegistrationConfig, RegistrationInputError, verify_candidates
 from registration import prepare as prepare_registration
 
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
@@ -97,7 +97,16 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
     t0 = time.perf_counter()
     cfg = config or RegistrationConfig()
     cal = calibration or DEFAULT_CALIBRATION
-    query = prepare_registration(np.asarray(query_points, np.float64)[:, :3], cfg)
+    xyz = np.asarray(query_points, np.float64)[:, :3]
+    if len(xyz) and np.linalg.norm(xyz, axis=1).max() <= 1.01:
+        # a benchmark-form cloud (unit ball; no real scan fits in a metre): the builder's scale
+        from index.build import NOMINAL_SUBMAP_RADIUS_M
+
+        xyz = xyz * NOMINAL_SUBMAP_RADIUS_M
+    try:
+        query = prepare_registration(xyz, cfg)
+    except RegistrationInputError:  # too few points to register: nothing can be verified
+        return Verdict("unknown", 0.0, [], (time.perf_counter() - t0) * 1e3)
     entries = []
     for rank, cid in enumerate(int(c) for c in candidate_ids):
         stored = map_index.cloud(cid) if cid >= 0 else None
