@@ -97,18 +97,18 @@ def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries
         query = RegCloud.from_compact(mi.cloud(q.id).arrays)
         results = verify_candidates(query, [RegCloud.from_compact(s.arrays) for _, s in stored], cfg)
         best = max(range(len(results)), key=lambda i: (results[i].inliers, results[i].fitness, -i))
-        b = by_id[stored[best][0]]
+        answer = by_id[stored[best][0]]
         scores.append(results[best].inliers)
         fitness.append(results[best].fitness)
-        correct.append(math.dist((b.x, b.y, b.z), (q.x, q.y, q.z)) <= radius_m)
+        correct.append(math.dist((answer.x, answer.y, answer.z), (q.x, q.y, q.z)) <= radius_m)
         mapped.append(has_place)
     if len(scores) < 10 or not any(correct) or all(correct):
         raise IndexError_(f"{mi.index_dir}: {len(scores)} calibration queries, {sum(correct)} of them answered "
                           "right; need at least 10 with both right and wrong answers (a map with revisits)")
     s, c = np.array(scores, float), np.array(correct, bool)
-    a, b = fit_logistic(s, c)
+    slope, intercept = fit_logistic(s, c)
     cut = threshold_for_precision(s, c, target)
-    calibration = {"a": a, "b": b, "feature": "inliers", "calibrated": True, "target_precision": target,
+    calibration = {"a": slope, "b": intercept, "feature": "inliers", "calibrated": True, "target_precision": target,
                    "radius_m": radius_m, "samples": len(s), "k": k}
     if cut is None:  # no cut reaches the target: only perfect-looking answers pass
         cut = float(s.max()) + 1
