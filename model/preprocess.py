@@ -133,6 +133,18 @@ def is_benchmark_form(points: np.ndarray, n_points: int = BENCHMARK_POINTS, tol:
 # compiled kernels (numba, float64; one pass each)
 
 
+@numba.njit(cache=True, nogil=True)
+def _compact(points, keep, count):  # pragma: no cover - compiled
+    """The ``count`` rows of ``points`` where ``keep`` is set, in order (one pass, no temporaries)."""
+    out = np.empty((count, 3))
+    j = 0
+    for i in range(points.shape[0]):
+        if keep[i]:
+            out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]
+            j += 1
+    return out
+
+
 @numba.njit(inline="always")
 def _mix(x):  # pragma: no cover - compiled. splitmix64's finaliser: a bijection of uint64
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -149,13 +161,7 @@ def _crop_shell(points, r_min, r_max):  # pragma: no cover - compiled
         d = points[i, 0] * points[i, 0] + points[i, 1] * points[i, 1] + points[i, 2] * points[i, 2]
         keep[i] = lo <= d <= hi
         count += keep[i]
-    out = np.empty((count, 3))
-    j = 0
-    for i in range(points.shape[0]):
-        if keep[i]:
-            out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]
-            j += 1
-    return out
+    return _compact(points, keep, count)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -251,13 +257,7 @@ def _above(points, plane, threshold):  # pragma: no cover - compiled
     for i in range(points.shape[0]):
         keep[i] = plane[0] * points[i, 0] + plane[1] * points[i, 1] + plane[2] * points[i, 2] + plane[3] > threshold
         count += keep[i]
-    out = np.empty((count, 3))
-    j = 0
-    for i in range(points.shape[0]):
-        if keep[i]:
-            out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]
-            j += 1
-    return out
+    return _compact(points, keep, count)
 
 
 @numba.njit(cache=True, nogil=True)
