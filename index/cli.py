@@ -25,6 +25,13 @@ MAP_DIR layouts:
               suffix (.bin = kitti, .npy, .pcd, .ply) unless --format names one.
   KITTI       a sequence folder (velodyne/*.bin, calib.txt, poses.txt or ../../poses/SS.txt)
               or a dataset root with sequences/SS/ (each sequence with poses is a run)
+  bag         a ROS 1 .bag, a ROS 2 bag folder (sqlite3 or MCAP) or a bare .mcap file
+              (rpr[bags]): PointCloud2 scans of --topic, poses from an Odometry or
+              PoseStamped topic, from /tf, or computed with KISS-ICP (rpr[odometry])
+              when the bag has none; a scan every --keyframe-m metres becomes an entry
+  scans+traj  a folder of .pcd/.ply/.bin/.npy scans with a TUM (t x y z qx qy qz qw;
+              scans named by their time) or KITTI (a 3x4 pose a line, in file order)
+              trajectory: trajectory.txt, poses.txt, groundtruth.txt or --trajectory
 Raw scans are preprocessed (ground removal, 4096 points, unit ball); benchmark-form
 submaps pass through unchanged."""
 
@@ -48,6 +55,17 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--format", choices=SCAN_FORMATS, default=None, help="scan format of a poses.csv folder")
         sp.add_argument("--no-resume", action="store_true", help="ignore partial results of an interrupted run")
         sp.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+        sp.add_argument("--topic", default=None, help="a bag's PointCloud2 topic (default: its only one)")
+        sp.add_argument("--poses", default=None, metavar="TOPIC|tf|kiss-icp",
+                        help="a bag's poses: an Odometry/PoseStamped topic, tf, or kiss-icp "
+                             "(default: the pose topic, else /tf, else KISS-ICP)")
+        sp.add_argument("--map-frame", default=None, help="with /tf: the fixed frame (default: the tree's root)")
+        sp.add_argument("--sensor-frame", default=None,
+                        help="the frame the scans are taken in (default: the clouds' header frame)")
+        sp.add_argument("--keyframe-m", type=float, default=2.0,
+                        help="a drive's scan becomes an entry every this many metres (default 2)")
+        sp.add_argument("--trajectory", type=Path, default=None,
+                        help="a scan folder's TUM or KITTI trajectory file (default: found by name)")
 
     b = sub.add_parser("build", help="encode a map into a new index", epilog=MAP_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -155,7 +173,8 @@ def _build(args) -> int:
     encoder = _encoder_for_building(args)
     s = build_index(args.map_dir, args.out, encoder, kind=args.kind, batch_size=args.batch_size,
                     workers=args.workers, progress=not args.no_progress, fmt=args.format,
-                    resume=not args.no_resume)
+                    resume=not args.no_resume, drive_options=_drive_options(args))
+    _print_drive(s.get("drive"))
     print(f"index kind: {s['kind']} ({s['kind_reason']})")
     print(f"built {s['index_dir']}: {s['count']} submaps ({s['layout']} layout), id {s['index_id']}")
     print(f"encoded {s['encoded']} (resumed {s['resumed']}) at {s['submaps_per_s']} submaps/s, "
@@ -163,12 +182,41 @@ def _build(args) -> int:
     return 0
 
 
+def _drive_options(args):
+    from index.drives import DriveOptions
+
+    return DriveOptions(topic=args.topic, poses=args.poses, map_frame=args.map_frame, sensor_frame=args.sensor_frame,
+                        keyframe_m=args.keyframe_m, trajectory=args.trajectory, progress=not args.no_progress)
+
+
+def _print_drive(drive: dict | None) -> None:
+    """What was read from a recorded drive: scans, keyframes, poses, sensor, anything skipped."""
+    if not drive:
+        return
+    sensor = drive.get("sensor") or {}
+    print(f"drive {drive['path']} ({drive['format']}{', ' + drive['topic'] if drive.get('topic') else ''}): "
+          f"{drive['scans']} scans, {drive['keyframes']} keyframes every {drive['keyframe_m']} m over "
+          f"{drive['path_length_m']} m; poses from {drive['poses']['source']}")
+    if drive.get("scans_per_s"):
+        print(f"  read at {drive['scans_per_s']} scans/s (decoding alone {drive['decode_scans_per_s']} scans/s)")
+    if sensor.get("beams") is not None:
+        fov = sensor["vertical_fov_deg"]
+        print(f"  sensor: {sensor['beams']} beams ({sensor['beams_from']}), vertical view {fov[0]} to {fov[1]} deg, "
+              f"range {sensor['range_m']} m, {sensor['points_per_scan']} points a scan")
+    if drive.get("scans_without_pose"):
+        print(f"  skipped {drive['scans_without_pose']} scans without a pose")
+    if drive.get("truncated") or drive.get("undecodable"):
+        print(f"  warning: {drive['read']}")
+
+
 def _add(args) -> int:
     from index.build import add_to_index
 
     encoder = _encoder_for_building(args)
     s = add_to_index(args.index_dir, args.more_dir, encoder, batch_size=args.batch_size, workers=args.workers,
-                     progress=not args.no_progress, fmt=args.format, resume=not args.no_resume)
+                     progress=not args.no_progress, fmt=args.format, resume=not args.no_resume,
+                     drive_options=_drive_options(args))
+    _print_drive(s.get("drive"))
     print(f"added {s['added']} submaps (ids {s['ids'][0]}-{s['ids'][1]}), skipped {s['skipped']} already present; "
           f"{s['count']} in all, id {s['index_id']}" if s["added"] else
           f"nothing added ({s['skipped']} already present); {s['count']} in all")
@@ -245,14 +293,13 @@ def _query(args) -> int:
 
     from index.store import MapIndex
     from model.io import format_from_suffix, read_scan
-    from model.preprocess import PrepareConfig, prepare
+    from model.preprocess import prepare
 
     encoder = load_encoder(args.weights)
     with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
                        expected_weights_digest=encoder.weights_digest) as idx:
-        config = PrepareConfig(**idx.manifest.get("preprocess", {}))
         points = read_scan(args.scan, args.format or format_from_suffix(args.scan))
-        cloud = prepare(points, config)
+        cloud = prepare(points, idx.prepare_config)
         descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)
         scores, ids = idx.search(descriptor, max(args.k, 0 if args.no_verify else args.verify_k))
         hits = [(float(s), r) for s, r in zip(scores[0], idx.metadata(ids[0]), strict=True) if r is not None]
@@ -261,7 +308,7 @@ def _query(args) -> int:
             from index.verification import verify
 
             verdict = verify(idx, points, [r.id for _, r in hits[:args.verify_k]],
-                             calibration=idx.manifest.get("calibration"))
+                             calibration=idx.calibration)
             score_of = {r.id: s for s, r in hits}
             rec_of = {r.id: r for _, r in hits}
             verified = [(score_of[v.id], rec_of[v.id]) for v in verdict.candidates]

@@ -92,6 +92,11 @@ class CloudReader:
     def present(index_dir: Path) -> bool:
         return (Path(index_dir) / f"{PREFIX}.ids.npy").is_file()
 
+    def close(self) -> None:
+        """Drop the memory maps (each is unmapped once no view handed out still refers to it)."""
+        self._fields = {}
+        self._ids = np.empty(0, np.int64)
+
     def __len__(self) -> int:
         return len(self._ids)
 

@@ -8,6 +8,7 @@ in atomically (``datasets.files``), so an open MapIndex always sees one consiste
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import faiss
 import numpy as np
 
 from index import kinds
+from index.browse import MapBrowser
 from index.clouds import CloudReader, StoredCloud
 from index.errors import IndexCorruptError, IndexMismatchError
 from index.manifest import (
@@ -26,6 +28,7 @@ from index.manifest import (
 )
 from index.metadata import METADATA_FILE, MetadataReader, write_metadata
 from index.records import SubmapRecord, bounding_box
+from model.preprocess import PrepareConfig
 from model.spec import DESCRIPTOR_SPEC, DescriptorSpec
 
 log = logging.getLogger(__name__)
@@ -46,6 +49,8 @@ class MapIndex:
         self._meta = meta
         self.spec = DescriptorSpec.from_dict(manifest["spec"])
         self._clouds = CloudReader(self.index_dir) if CloudReader.present(self.index_dir) else None
+        self._browser: MapBrowser | None = None  # opened on first use: most clients never list the map
+        self._browser_lock = threading.Lock()
 
     @classmethod
     def open(cls, index_dir: str | Path, *, expected_spec: DescriptorSpec | None = DESCRIPTOR_SPEC,
@@ -95,6 +100,31 @@ class MapIndex:
 
     def close(self) -> None:
         self._meta.close()
+        if self._clouds is not None:
+            self._clouds.close()
+            self._clouds = None
+        with self._browser_lock:
+            if self._browser is not None:
+                self._browser.close()
+                self._browser = None
+
+    @property
+    def browser(self) -> MapBrowser:
+        """Paged, filtered listing of the map's entries (:class:`index.browse.MapBrowser`)."""
+        with self._browser_lock:
+            if self._browser is None:
+                self._browser = MapBrowser(self.index_dir)
+            return self._browser
+
+    @property
+    def prepare_config(self) -> PrepareConfig:
+        """The preprocessing the map's scans went through; queries must go through the same."""
+        return PrepareConfig(**self.manifest.get("preprocess", {}))
+
+    @property
+    def calibration(self) -> dict | None:
+        """The confidence fit of ``rpr-index calibrate`` (None: uncalibrated)."""
+        return self.manifest.get("calibration")
 
     def __enter__(self) -> MapIndex:
         return self

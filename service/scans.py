@@ -11,7 +11,7 @@ from starlette.requests import Request
 
 from model.errors import RprError
 from model.io import read_scan
-from model.preprocess import BENCHMARK_POINTS, is_benchmark_form, prepare
+from model.preprocess import BENCHMARK_POINTS, PrepareConfig, is_benchmark_form, prepare
 from service.errors import BadRequestError, NotBenchmarkFormError, PayloadTooLargeError
 
 
@@ -20,6 +20,7 @@ class PreparedScan:
     """One scan turned into the encoder's input, with what it cost."""
 
     cloud: np.ndarray  # (4096, 3) float64
+    raw: np.ndarray  # (n, 3) the points as read, for registration against the map's clouds
     points: int  # points read from the body
     parse_ms: float
     preprocess_ms: float
@@ -81,8 +82,12 @@ async def read_scans(request: Request, limit: int, max_files: int) -> list[tuple
     return out
 
 
-def prepare_scan(data: bytes, fmt: str, preprocessed: bool, max_points: int) -> PreparedScan:
+def prepare_scan(data: bytes, fmt: str, preprocessed: bool, max_points: int,
+                 config: PrepareConfig | None = None) -> PreparedScan:
     """Parse one scan and bring it into benchmark form (CPU work: call it off the event loop).
+
+    ``config`` is the preprocessing the map was built with (its manifest's ``preprocess``), so
+    queries are prepared exactly as the map's entries were.
 
     Raises:
         UnknownFormatError, EmptyScanError, ScanFormatError, ScanValueError, PointCountError,
@@ -100,9 +105,10 @@ def prepare_scan(data: bytes, fmt: str, preprocessed: bool, max_points: int) -> 
                 f"{np.abs(points).max():.3g} (send preprocessed=false to have the service prepare it)")
         cloud = points
     else:
-        cloud = prepare(points)
+        cloud = prepare(points, config)
     cloud = np.require(cloud, np.float64, ["C", "W"])  # bytes-backed arrays are read-only views
-    return PreparedScan(cloud, len(points), (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3)
+    return PreparedScan(cloud, points[:, :3], len(points), (t1 - t0) * 1e3,
+                        (time.perf_counter() - t1) * 1e3)
 
 
 def name_error(exc: RprError, name: str, position: int) -> RprError:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, Field
 
 
@@ -29,26 +31,64 @@ class Submap(BaseModel):
     id: int
     run: str
     timestamp: int
-    source: str
+    source: str = Field(description="the scan's file, relative to the map folder (never a server path)")
     position: Position
     orientation: Orientation
+
+
+class Check(BaseModel):
+    """What registering the query against one candidate found."""
+
+    rank_before: int = Field(description="1-based rank in the descriptor search, before re-ranking")
+    inliers: int = Field(description="feature correspondences the robust fit kept")
+    fitness: float = Field(description="share of the query's points within the fine alignment's reach")
+    rmse: float | None = Field(description="RMS distance of those points after alignment, in the "
+                               "entry's units (None: the alignment found no such points)")
+    confidence: float = Field(description="calibrated probability that this candidate is the place")
 
 
 class Match(Submap):
     """A retrieved submap with its rank and similarity."""
 
-    rank: int = Field(description="1 for the best match")
+    rank: int = Field(description="1 for the best match (after re-ranking where verified)")
     score: float = Field(description="inner product of unit descriptors, in [-1, 1]")
     distance: float = Field(description="Euclidean distance between the descriptors, in [0, 2]")
+    check: Check | None = Field(None, description="registration of this candidate (verified answers)")
+
+
+class Pose(BaseModel):
+    """The query sensor's 6-DoF pose in the map frame."""
+
+    matrix: list[list[float]] = Field(description="4x4 row-major transform, sensor frame to map frame")
+    position: Position
+    orientation: Orientation
+
+
+Status = Literal["matched", "ambiguous", "unknown", "unverified"]
 
 
 class Answer(BaseModel):
-    """The location the service answers: the best match's pose."""
+    """The location the service answers: the best match, and where verified the scan's own pose.
+
+    ``status``: ``matched`` (the best candidate clears the map's calibrated threshold and no other
+    confident candidate is elsewhere), ``ambiguous`` (one is), ``unknown`` (this place is probably
+    not in the map; do not act on the match), ``unverified`` (``verify=false``, or the index
+    stores no registration clouds: descriptor ranking only, no pose, no confidence).
+    """
 
     submap_id: int
     score: float
-    position: Position
+    position: Position = Field(description="the matched entry's stored position")
     orientation: Orientation
+    status: Status = "unverified"
+    confidence: float | None = Field(None, description="in [0, 1]; None where unverified")
+    pose: Pose | None = Field(None, description="the scan's pose in the map (matched or ambiguous "
+                              "answers on metric entries only)")
+    fitness: float | None = None
+    inliers: int | None = None
+    scale: Literal["metric", "normalised"] | None = Field(
+        None, description="normalised: the entry is a benchmark-form submap, registered up to its "
+        "stored scale, so no metric pose is given")
 
 
 class Timings(BaseModel):
@@ -59,6 +99,7 @@ class Timings(BaseModel):
     queue: float = Field(description="waiting for the encoder's batch to start")
     encode: float = Field(description="the encoder call (shared by every cloud in its batch)")
     search: float
+    verify: float = Field(0.0, description="registering the top candidates (0 where unverified)")
     total: float
 
 
@@ -95,7 +136,7 @@ class IndexInfo(BaseModel):
     weights_digest: str
     built_at: str | None = None
     bbox: dict | list | None = None
-    extra: dict = Field(default_factory=dict, description="any further manifest fields")
+    runs: dict[str, int] = Field(default_factory=dict, description="submaps per run")
 
 
 class Health(BaseModel):
@@ -107,7 +148,8 @@ class Ready(BaseModel):
     encoder: bool
     index: bool
     weights_digest: str | None = None
-    weights_source: str | None = None
+    weights_source: str | None = Field(None, description="`seeded-init:SEED`, or `sha256:DIGEST` for "
+                                       "a checkpoint (named by its digest, never by its path)")
     index_id: str | None = None
 
 

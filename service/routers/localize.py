@@ -11,6 +11,7 @@ from fastapi import APIRouter, Query, Request
 
 from model.errors import RprError
 from model.spec import DESCRIPTOR_SPEC
+from service.answers import Verified, answer_of, verify_matches
 from service.batcher import BatchResult
 from service.errors import BadRequestError, NotReadyError
 from service.logs import request_id_var
@@ -24,7 +25,7 @@ from service.runtime import (
     SettingsDep,
 )
 from service.scans import PreparedScan, name_error, prepare_scan, read_scans
-from service.schemas import Answer, BatchLocalization, Localization, Match, Timings
+from service.schemas import BatchLocalization, Localization, Match, Timings
 
 router = APIRouter()
 
@@ -49,6 +50,9 @@ _BATCH_BODY = {
 _FMT = Query("kitti", alias="format", description="kitti, oxford, npy, pcd or ply")
 _TOP_K = Query(5, ge=1, le=100, description="matches to return")
 _PRE = Query(False, description="the scan is already in benchmark form (4096 points, unit ball)")
+_VERIFY = Query(True, description="re-rank the top verify_k by registration and give the scan's pose, "
+                "a status and a confidence (false: descriptor ranking only, the fast path)")
+_VERIFY_K = Query(10, ge=1, le=50, description="candidates to register when verifying")
 
 
 def search(index: Any, descriptors: np.ndarray, k: int) -> tuple[list[list[Match]], float]:
@@ -61,24 +65,34 @@ def search(index: Any, descriptors: np.ndarray, k: int) -> tuple[list[list[Match
     for row_scores, row_ids in zip(scores, ids, strict=True):
         keep = [(float(sc), int(i)) for sc, i in zip(row_scores, row_ids, strict=True) if i >= 0]
         records = index.metadata([i for _, i in keep])
-        out.append([Match(**to_submap(r).model_dump(), rank=rank, score=sc,
+        out.append([Match(**to_submap(r, index).model_dump(), rank=rank, score=sc,
                           distance=float(DESCRIPTOR_SPEC.distance_from_score(sc)))
                     for rank, ((sc, _), r) in enumerate(zip(keep, records, strict=True), start=1)
                     if r is not None])
     return out, (time.perf_counter() - t0) * 1e3
 
 
-def _localization(matches: list[Match], scan: PreparedScan, batch: BatchResult, search_ms: float,
-                  total_ms: float, index: Any, encoder: Any) -> Localization:
-    best = matches[0]
+def _localization(matches: list[Match], verified: Verified | None, scan: PreparedScan,
+                  batch: BatchResult, search_ms: float, total_ms: float, index: Any,
+                  encoder: Any) -> Localization:
     return Localization(
-        answer=Answer(submap_id=best.id, score=best.score, position=best.position,
-                      orientation=best.orientation),
-        matches=matches, points=scan.points, batch_size=batch.batch_size,
+        answer=answer_of(verified.matches if verified else matches, verified),
+        matches=verified.matches if verified else matches, points=scan.points,
+        batch_size=batch.batch_size,
         timings_ms=Timings(parse=scan.parse_ms, preprocess=scan.preprocess_ms, queue=batch.wait_ms,
-                           encode=batch.encode_ms, search=search_ms, total=total_ms),
+                           encode=batch.encode_ms, search=search_ms,
+                           verify=verified.ms if verified else 0.0, total=total_ms),
         index_id=index.index_id, weights_digest=encoder.weights_digest,
         request_id=request_id_var.get())
+
+
+async def _checked(rt: Any, index: Any, scan: PreparedScan, matches: list[Match], verify: bool,
+                   verify_k: int, top_k: int) -> tuple[list[Match], Verified | None]:
+    """The matches cut to ``top_k``, and their verification where asked and possible."""
+    if not verify:
+        return matches[:top_k], None
+    verified = await rt.run(verify_matches, index, scan.raw, matches, verify_k)
+    return matches, Verified(**{**verified.__dict__, "matches": verified.matches[:top_k]})
 
 
 # The index comes first among the dependencies: it checks that the whole service is ready.
@@ -87,15 +101,20 @@ def _localization(matches: list[Match], scan: PreparedScan, batch: BatchResult, 
              summary="Where was this scan taken?")
 async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encoder: EncoderDep,
                    rt: RuntimeDep, settings: SettingsDep, metrics: MetricsDep,
-                   fmt: str = _FMT, top_k: int = _TOP_K, preprocessed: bool = _PRE) -> Localization:
+                   fmt: str = _FMT, top_k: int = _TOP_K, preprocessed: bool = _PRE,
+                   verify: bool = _VERIFY, verify_k: int = _VERIFY_K) -> Localization:
     t0 = time.perf_counter()
     scans = await read_scans(request, settings.max_body_bytes, max_files=1)
-    scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points)
+    scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points,
+                        index.prepare_config)
     batch = await batcher.submit(scan.cloud[None])
-    [matches], search_ms = await rt.run(search, index, batch.descriptors, top_k)
+    verify = verify and index.has_clouds
+    [matches], search_ms = await rt.run(search, index, batch.descriptors,
+                                        max(top_k, verify_k) if verify else top_k)
     metrics.search.observe(search_ms / 1e3)
-    return _localization(matches, scan, batch, search_ms, (time.perf_counter() - t0) * 1e3,
-                         index, encoder)
+    matches, verified = await _checked(rt, index, scan, matches, verify, verify_k, top_k)
+    return _localization(matches, verified, scan, batch, search_ms,
+                         (time.perf_counter() - t0) * 1e3, index, encoder)
 
 
 @router.post("/localize/batch", response_model=BatchLocalization, responses=ERRORS,
@@ -103,7 +122,8 @@ async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encod
 async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
                          encoder: EncoderDep, rt: RuntimeDep, settings: SettingsDep,
                          metrics: MetricsDep, fmt: str = _FMT, top_k: int = _TOP_K,
-                         preprocessed: bool = _PRE) -> BatchLocalization:
+                         preprocessed: bool = _PRE, verify: bool = _VERIFY,
+                         verify_k: int = _VERIFY_K) -> BatchLocalization:
     t0 = time.perf_counter()
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise BadRequestError("/localize/batch expects a multipart form with one file per scan")
@@ -111,21 +131,27 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
 
     async def one(pos: int, name: str, data: bytes) -> PreparedScan:
         try:
-            return await rt.run(prepare_scan, data, fmt, preprocessed, settings.max_points)
+            return await rt.run(prepare_scan, data, fmt, preprocessed, settings.max_points,
+                                index.prepare_config)
         except RprError as exc:
             raise name_error(exc, name, pos) from None
 
     prepared = await asyncio.gather(*(one(i, n, d) for i, (n, d) in enumerate(scans)))
     batch = await batcher.submit(np.stack([p.cloud for p in prepared]))
-    rows, search_ms = await rt.run(search, index, batch.descriptors, top_k)
+    verify = verify and index.has_clouds
+    rows, search_ms = await rt.run(search, index, batch.descriptors,
+                                   max(top_k, verify_k) if verify else top_k)
     metrics.search.observe(search_ms / 1e3)
+    checked = await asyncio.gather(*(_checked(rt, index, p, m, verify, verify_k, top_k)
+                                     for m, p in zip(rows, prepared, strict=True)))
     total = (time.perf_counter() - t0) * 1e3
-    results = [_localization(m, p, batch, search_ms, total, index, encoder)
-               for m, p in zip(rows, prepared, strict=True)]
+    results = [_localization(m, v, p, batch, search_ms, total, index, encoder)
+               for (m, v), p in zip(checked, prepared, strict=True)]
     return BatchLocalization(
         results=results,
         timings_ms=Timings(parse=sum(p.parse_ms for p in prepared),
                            preprocess=sum(p.preprocess_ms for p in prepared), queue=batch.wait_ms,
-                           encode=batch.encode_ms, search=search_ms, total=total),
+                           encode=batch.encode_ms, search=search_ms,
+                           verify=sum(v.ms for _, v in checked if v is not None), total=total),
         index_id=index.index_id, weights_digest=encoder.weights_digest,
         request_id=request_id_var.get())

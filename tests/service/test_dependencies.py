@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from index.records import SubmapRecord
+from model.preprocess import PrepareConfig
 from service.app import create_app
 from service.batcher import BatchResult
 from service.runtime import Runtime, get_batcher, get_encoder, get_index
@@ -31,6 +32,8 @@ class FakeIndex:
     """Two submaps; every search ranks id 42 first."""
 
     index_id = "fake-index"
+    has_clouds = False  # descriptor ranking only: no verification
+    prepare_config = PrepareConfig()
 
     def __init__(self):
         self.records = {42: _record(42, 123.0), 7: _record(7, -5.0)}

@@ -1,0 +1,131 @@
+"""Verified answers over HTTP: pose, status, confidence and the per-request switches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from index.records import quaternion_from_matrix
+from model.io import read_scan
+from model.rotation import random_so3
+from tests.conftest import KITTI_MINI
+from tests.service.conftest import kitti_bytes, oxford_bytes, place_cloud, rotate_z
+
+OCTET = {"content-type": "application/octet-stream"}
+KITTI_00 = KITTI_MINI / "sequences" / "00"
+
+
+@pytest.fixture(scope="module")
+def kitti_client(tmp_path_factory, encoder, make_settings):
+    """A service on KITTI 00's even frames (the odd ones are queries the map lacks)."""
+    if not KITTI_00.is_dir():
+        pytest.skip(f"real KITTI scans not found at {KITTI_00} (the project's ../shared/data)")
+    from fastapi.testclient import TestClient
+
+    from index.build import build_index, remove_from_index
+    from index.sources import read_map
+    from service.app import create_app
+
+    out = tmp_path_factory.mktemp("kitti_service") / "idx"
+    build_index(KITTI_00, out, encoder, progress=False, workers=0)
+    remove_from_index(out, [1, 3, 5, 7, 9])
+    items = read_map(KITTI_00)[1]
+    with TestClient(create_app(make_settings(index_dir=out), encoder=encoder)) as c:
+        yield c, items
+
+
+def _truth(item) -> np.ndarray:
+    """The item's ground-truth sensor pose, 4x4 in the map frame."""
+    from index.records import SubmapRecord
+    from index.verification import record_pose
+
+    return record_pose(SubmapRecord(id=0, run=item.run, timestamp=item.timestamp, source="",
+                                    x=item.x, y=item.y, z=item.z, qw=item.qw, qx=item.qx,
+                                    qy=item.qy, qz=item.qz, yaw=item.yaw))
+
+
+def _pose_error(matrix, truth):
+    d = np.linalg.inv(truth) @ np.asarray(matrix)
+    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(d[:3, 3])), float(angle)
+
+
+@pytest.mark.parametrize("turn", ["none", "so3"])
+def test_an_unmapped_kitti_frame_is_answered_with_its_pose(kitti_client, turn):
+    client, items = kitti_client
+    rot = np.eye(3) if turn == "none" else random_so3(np.random.default_rng(3))
+    points = read_scan(items[5].path, "kitti")[:, :3] @ rot.T
+    r = client.post("/localize", params={"format": "kitti", "top_k": 3}, content=kitti_bytes(points),
+                    headers=OCTET)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    answer = body["answer"]
+    assert answer["status"] == "matched" and answer["scale"] == "metric"
+    assert 0.0 < answer["confidence"] <= 1.0 and answer["inliers"] > 0 and answer["fitness"] > 0.3
+    # the scan's frame is the rotated one: its pose is the truth with the turn undone
+    undo = np.eye(4)
+    undo[:3, :3] = rot.T
+    metres, degrees = _pose_error(answer["pose"]["matrix"], _truth(items[5]) @ undo)
+    assert metres < 0.2 and degrees < 1.0, (metres, degrees)
+    pose = answer["pose"]
+    assert [pose["position"][k] for k in "xyz"] == pytest.approx(np.asarray(pose["matrix"])[:3, 3].tolist())
+    q = quaternion_from_matrix(np.asarray(pose["matrix"])[:3, :3])
+    assert [pose["orientation"][k] for k in ("qw", "qx", "qy", "qz")] == pytest.approx(q)
+    assert body["matches"][0]["id"] == answer["submap_id"] and body["matches"][0]["check"] is not None
+    assert len(body["matches"]) == 3 and [m["rank"] for m in body["matches"]] == [1, 2, 3]
+    assert body["timings_ms"]["verify"] > 0
+
+
+def test_verify_false_is_the_descriptor_fast_path(kitti_client):
+    client, items = kitti_client
+    r = client.post("/localize", params={"format": "kitti", "verify": "false", "top_k": 4},
+                    content=kitti_bytes(read_scan(items[5].path, "kitti")[:, :3]), headers=OCTET)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["answer"]["status"] == "unverified"
+    assert body["answer"]["pose"] is None and body["answer"]["confidence"] is None
+    assert all(m["check"] is None for m in body["matches"]) and len(body["matches"]) == 4
+    assert body["timings_ms"]["verify"] == 0
+    scores = [m["score"] for m in body["matches"]]
+    assert scores == sorted(scores, reverse=True)
+
+
+def test_verify_k_limits_the_checked_candidates(kitti_client):
+    client, items = kitti_client
+    data = kitti_bytes(read_scan(items[5].path, "kitti")[:, :3])
+    body = client.post("/localize", params={"format": "kitti", "verify_k": 2, "top_k": 5},
+                       content=data, headers=OCTET).json()
+    checked = [m for m in body["matches"] if m["check"] is not None]
+    assert len(checked) == 2 and body["matches"][:2] == checked  # verified first, the rest after
+    assert len(body["matches"]) == 5
+    assert sorted(m["check"]["rank_before"] for m in checked) == [1, 2]
+
+
+@pytest.mark.parametrize("value", ["0", "51", "many"])
+def test_a_bad_verify_k_is_a_422_naming_it(client, value):
+    r = client.post("/localize", params={"format": "oxford", "verify_k": value},
+                    content=oxford_bytes(place_cloud(1)), headers=OCTET)
+    assert r.status_code == 422
+    assert "verify_k" in r.text
+
+
+def test_a_benchmark_form_map_is_verified_up_to_its_scale(client):
+    """The seeded maps hold normalised submaps: a status and a check, but no metric pose."""
+    r = client.post("/localize", params={"format": "oxford", "top_k": 3},
+                    content=oxford_bytes(rotate_z(place_cloud(4), 1.1)), headers=OCTET)
+    assert r.status_code == 200, r.text
+    answer = r.json()["answer"]
+    assert answer["scale"] == "normalised" and answer["pose"] is None
+    assert answer["status"] in ("matched", "ambiguous", "unknown")
+    assert answer["position"]["x"] == pytest.approx(80.0)
+
+
+def test_a_scan_from_another_place_is_answered_unknown(kitti_client):
+    """A scan of a scene the map does not hold: the top-1 still comes back, marked unknown."""
+    client, _ = kitti_client
+    scene = place_cloud(77, 20000) * 25.0
+    r = client.post("/localize", params={"format": "kitti"}, content=kitti_bytes(scene), headers=OCTET)
+    assert r.status_code == 200, r.text
+    answer = r.json()["answer"]
+    assert answer["status"] == "unknown" and answer["pose"] is None
+    assert answer["confidence"] < 0.9
