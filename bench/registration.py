@@ -17,6 +17,7 @@ machine compare within one run; the load average at the start is printed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -34,6 +35,7 @@ sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != 
 from registration import (  # noqa: E402
     RegCloud,
     RegistrationConfig,
+    limit_blas_threads,
     prepare,
     register,
     verify_candidates,
@@ -88,6 +90,7 @@ def main() -> None:
     args = ap.parse_args()
     if not KITTI.is_dir():
         raise SystemExit(f"KITTI scans not found at {KITTI}")
+    limit_blas_threads(1)  # as the service and the CLIs do (index.verification)
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores); repeats {args.repeats}")
     results: dict = {}
 
@@ -174,33 +177,47 @@ def main() -> None:
             }
 
     # Issue 12's scenario: query features once + 10 stored candidates (9 from the query's own
-    # sequence, one from another), the query turned 180 degrees.
-    for name in ("GICP (default)", "fast: 40 m, 500 kp, PLANE_ICP"):
-        vcfg = variants[name]
+    # sequence, one from another), the query turned 180 degrees. Wall time and process CPU time
+    # (all threads) side by side: on a shared machine the CPU time is the steadier figure.
+    scenarios = {
+        "all refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=None), 1),
+        "default (top 3 refined), 1 thread": (cfg, 1),
+        "default (top 3 refined), 2 threads": (cfg, 2),
+        "fast variant, 2 threads": (dataclasses.replace(variants["fast: 40 m, 500 kp, PLANE_ICP"],
+                                                        fine_candidates=3), 2),
+    }
+    print("\n| verify 10 candidates | wall ms p50 / p90 | CPU ms p50 | query features ms | "
+          "best candidate's pose ok | target 40 ms p50 |\n|---|---|---|---|---|---|")
+    for name, (vcfg, workers) in scenarios.items():
         compact = {k: prepare(v, vcfg).to_compact() for k, v in raw.items()}
-        per_query, feat_q = [], []
+        per_query, cpu, feat_q, ok = [], [], [], 0
         for i, s in enumerate(SEQS):
             other = SEQS[(i + 1) % len(SEQS)]
             keys = [(s, f) for f in range(1, 10)] + [(other, 0)]
-            q = raw[(s, 0)] @ turn("yaw180", 0)[:3, :3].T
-            ts = []
+            m = turn("yaw180", 0)
+            q = raw[(s, 0)] @ m[:3, :3].T
+            ts, cs = [], []
             for _ in range(args.repeats):
                 cands = [RegCloud.from_compact(compact[k]) for k in keys]
-                t = time.perf_counter()
-                res = verify_candidates(q, cands, vcfg)
+                t, c = time.perf_counter(), time.process_time()
+                res = verify_candidates(q, cands, vcfg, workers=workers)
                 ts.append((time.perf_counter() - t) * 1e3)
+                cs.append((time.process_time() - c) * 1e3)
             per_query.append(float(np.median(ts)))
+            cpu.append(float(np.median(cs)))
             feat_q.append(res[0].stages_ms["features"])
-        print(
-            f"\n[{name}] verify 10 candidates (query features once + 10 x global+fine+score): "
-            f"{stats(per_query)} ms p50 / p90 per query, of which query features "
-            f"{np.median(feat_q):.1f} ms; target 40 ms p50: "
-            f"{'met' if np.median(per_query) <= 40 else 'NOT met'}"
-        )
+            best = max(range(len(res)), key=lambda j: (res[j].inliers, res[j].fitness))
+            bs, bf = keys[best]
+            # transform: query (turned) points -> candidate frame
+            truth = np.linalg.inv(poses[bs][bf]) @ poses[s][0] @ np.linalg.inv(m)
+            rot, trans = errors(res[best].transform, truth)
+            ok += rot < 1.0 and trans < 0.2
+        p50 = float(np.median(per_query))
+        print(f"| {name} | {stats(per_query)} | {np.median(cpu):.1f} | {np.median(feat_q):.1f} | "
+              f"{ok}/{len(SEQS)} | {'met' if p50 <= 40 else 'NOT met'} |")
         results[f"verify10_ms/{name}"] = {
-            "p50": float(np.median(per_query)),
-            "p90": float(np.percentile(per_query, 90)),
-            "query_features_p50": float(np.median(feat_q)),
+            "p50": p50, "p90": float(np.percentile(per_query, 90)), "cpu_p50": float(np.median(cpu)),
+            "query_features_p50": float(np.median(feat_q)), "pose_ok": ok / len(SEQS),
         }
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

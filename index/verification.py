@@ -11,13 +11,18 @@ the answer is ``unknown``, and two strong candidates at different places make it
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from index.records import SubmapRecord
-from registration import RegCloud, RegistrationConfig, RegistrationInputError, verify_candidates
+from registration import (
+    RegCloud,
+    RegistrationConfig,
+    RegistrationInputError,
+    limit_blas_threads,
+    verify_candidates,
+)
 from registration import prepare as prepare_registration
 
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
@@ -94,6 +99,7 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
     """
     import time
 
+    _one_blas_thread()
     t0 = time.perf_counter()
     cfg = config or RegistrationConfig()
     cal = calibration or DEFAULT_CALIBRATION
@@ -113,7 +119,7 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
         if stored is not None:
             entries.append((rank, cid, stored))
     clouds = [RegCloud.from_compact(s.arrays) for _, _, s in entries]
-    results = _register_all(query, clouds, cfg, workers)
+    results = verify_candidates(query, clouds, cfg, workers=workers)
     records = map_index.metadata([cid for _, cid, _ in entries])
     verified = []
     for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True):
@@ -132,15 +138,15 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
     return Verdict(status, confidence, verified, (time.perf_counter() - t0) * 1e3)
 
 
-def _register_all(query: RegCloud, clouds: list[RegCloud], cfg: RegistrationConfig, workers: int):
-    if workers <= 1 or len(clouds) <= 1:
-        return verify_candidates(query, clouds, cfg)
-    # small_gicp and the k-d trees release the GIL for most of their work; the query's cached
-    # structures are built once before the threads share them
-    first = verify_candidates(query, clouds[:1], cfg)
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        rest = list(pool.map(lambda c: verify_candidates(query, [c], cfg)[0], clouds[1:]))
-    return first + rest
+_BLAS_LIMITED = False
+
+
+def _one_blas_thread() -> None:
+    """Once per process: registration's small products run best on one BLAS thread."""
+    global _BLAS_LIMITED
+    if not _BLAS_LIMITED:
+        limit_blas_threads(1)
+        _BLAS_LIMITED = True
 
 
 def decide(verified: list[VerifiedCandidate], *, records_by_id: dict[int, SubmapRecord],

@@ -10,6 +10,7 @@ from registration.features import RegCloud, prepare_for_registration
 from registration.verify import (
     RegistrationConfig,
     RegistrationResult,
+    limit_blas_threads,
     prepare,
     register,
     verify_candidates,
@@ -20,6 +21,7 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationInputError",
     "RegistrationResult",
+    "limit_blas_threads",
     "prepare",
     "prepare_for_registration",
     "register",

@@ -23,6 +23,7 @@ import small_gicp
 from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
+from registration import kernels
 from registration.errors import RegistrationInputError
 
 FPFH_DIM = 33
@@ -135,13 +136,15 @@ def voxel_downsample(xyz: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def estimate_normals(
-    points: np.ndarray, pairs: np.ndarray, radius: float, min_neighbours: int = 5
+    points: np.ndarray, pairs: np.ndarray, radius: float, min_neighbours: int = 5,
+    *, reference: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """PCA normals of radius neighbourhoods, turned towards the origin (the sensor).
 
     The neighbourhoods come from the unordered pair list the FPFH needs anyway (pairs farther
     than ``radius`` are dropped), so no second neighbour search is made; the covariances are
-    accumulated with bincount over the pairs, in coordinates relative to each point.
+    accumulated over the pairs (compiled, :func:`kernels.neighbour_moments`; ``reference=True``
+    takes the numpy bincount form it is tested against), in coordinates relative to each point.
 
     Args:
         points: (N, 3) float64.
@@ -155,23 +158,15 @@ def estimate_normals(
         off bare planes; a point with fewer than ``min_neighbours`` gets planarity inf.
     """
     n = len(points)
-    i, j = pairs[:, 0], pairs[:, 1]
-    dp = points[j] - points[i]
-    close = np.einsum("ij,ij->i", dp, dp) <= radius * radius
-    i, j, dp = i[close], j[close], dp[close]
-    ends = np.concatenate([i, j])
-    rel = np.concatenate([dp, -dp])  # neighbour minus point, for both ends
-    cnt = np.bincount(ends, minlength=n).astype(np.float64) + 1.0  # the point itself (rel 0)
-    mean = np.stack([np.bincount(ends, rel[:, a], minlength=n) for a in range(3)], 1) / cnt[:, None]
+    if reference:
+        cnt, mean, m2 = _moments_numpy(points, pairs, radius)
+    else:
+        cnt, mean, m2 = kernels.neighbour_moments(points, pairs, float(radius))
     cov = np.empty((n, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            m = (
-                np.bincount(ends, rel[:, a] * rel[:, b], minlength=n) / cnt
-                - mean[:, a] * mean[:, b]
-            )
-            cov[:, a, b] = m
-            cov[:, b, a] = m
+    for k, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        m = m2[:, k] - mean[:, a] * mean[:, b]
+        cov[:, a, b] = m
+        cov[:, b, a] = m
     evals, evecs = np.linalg.eigh(cov)
     normals = np.ascontiguousarray(evecs[:, :, 0])
     # A lone point or a pair has no plane: its eigenvectors are arbitrary, so rotating the cloud
@@ -185,6 +180,22 @@ def estimate_normals(
     planarity = (evals[:, 1] - evals[:, 0]) / np.maximum(evals[:, 2], 1e-12)
     planarity[cnt - 1 < min_neighbours] = np.inf
     return normals, planarity, cnt - 1
+
+
+def _moments_numpy(points: np.ndarray, pairs: np.ndarray, radius: float):
+    """The reference of :func:`kernels.neighbour_moments`: bincounts over both ends of each pair."""
+    n = len(points)
+    i, j = pairs[:, 0], pairs[:, 1]
+    dp = points[j] - points[i]
+    close = np.einsum("ij,ij->i", dp, dp) <= radius * radius
+    i, j, dp = i[close], j[close], dp[close]
+    ends = np.concatenate([i, j])
+    rel = np.concatenate([dp, -dp])  # neighbour minus point, for both ends
+    cnt = np.bincount(ends, minlength=n).astype(np.float64) + 1.0  # the point itself (rel 0)
+    mean = np.stack([np.bincount(ends, rel[:, a], minlength=n) for a in range(3)], 1) / cnt[:, None]
+    m2 = np.stack([np.bincount(ends, rel[:, a] * rel[:, b], minlength=n) / cnt
+                   for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))], 1)
+    return cnt, mean, m2
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -242,6 +253,8 @@ def compute_fpfh(
     radius: float,
     query: np.ndarray | None = None,
     pairs: np.ndarray | None = None,
+    *,
+    reference: bool = False,
 ) -> np.ndarray:
     """FPFH descriptors (Open3D's definition) of ``points[query]`` (all points by default).
 
@@ -254,8 +267,10 @@ def compute_fpfh(
         normals: (N, 3) unit normals.
         tree: a cKDTree over ``points``.
         radius: neighbourhood radius in metres (SPFH and FPFH alike, as Open3D).
-        query: optional indices of the points to describe.
+        query: optional indices of the points to describe (distinct).
         pairs: optional precomputed ``tree.query_pairs(radius, output_type="ndarray")``.
+        reference: the numpy form (bincounts and a sparse product) instead of the compiled
+            loops of :mod:`registration.kernels`; the two are tested equal.
 
     Returns:
         (len(query), 33) float32.
@@ -264,6 +279,12 @@ def compute_fpfh(
     query = np.arange(n) if query is None else np.asarray(query)
     if pairs is None:
         pairs = tree.query_pairs(radius, output_type="ndarray")
+    if not reference:
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        table = kernels.spfh(pts, np.ascontiguousarray(normals, dtype=np.float64), pairs)
+        rows = np.full(n, -1, dtype=np.int64)
+        rows[query] = np.arange(len(query))
+        return kernels.fpfh(pts, pairs, table, rows, query.astype(np.int64)).astype(np.float32)
     i, j = pairs[:, 0], pairs[:, 1]
     f = _pair_features(points[i], normals[i], points[j], normals[j])
     # Bin edges as Open3D: theta in [-pi, pi], alpha and phi in [-1, 1], 11 bins each.

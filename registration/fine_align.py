@@ -45,6 +45,12 @@ def _gicp_cloud(cloud: RegCloud, k: int) -> tuple[small_gicp.PointCloud, small_g
     return hit
 
 
+def prepare_target(cloud: RegCloud, method: str = "GICP", covariance_k: int = 10) -> None:
+    """Build ``cloud``'s small_gicp structures now (before threads share it as a target)."""
+    if method != "none":
+        _gicp_cloud(cloud, covariance_k)
+
+
 def fine_align(
     source: RegCloud,
     target: RegCloud,

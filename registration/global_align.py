@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from registration import kernels
+
 
 @dataclass(frozen=True)
 class GlobalResult:
@@ -97,9 +99,19 @@ def kabsch(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.
 def _count_inliers(
     transforms: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr: float
 ) -> np.ndarray:
+    """The numpy reference of :func:`kernels.count_inliers` (tests hold them equal)."""
     moved = np.einsum("hij,nj->hni", transforms[:, :3, :3], src) + transforms[:, None, :3, 3]
     res2 = ((moved - tgt[None]) ** 2).sum(-1)
     return (res2 < thr * thr).sum(-1)
+
+
+def _compatibility(s: np.ndarray, t: np.ndarray, thr: float) -> np.ndarray:
+    """The numpy reference of :func:`kernels.length_compatibility`."""
+    ds = np.linalg.norm(s[:, None] - s[None], axis=-1)
+    dt = np.linalg.norm(t[:, None] - t[None], axis=-1)
+    compat = (np.abs(ds - dt) < thr).astype(np.float32)
+    np.fill_diagonal(compat, 0.0)
+    return compat
 
 
 def estimate(
@@ -141,10 +153,7 @@ def estimate(
     if m < 3:
         return GlobalResult(np.eye(4), 0, m, ia, ib)
 
-    ds = np.linalg.norm(s[:, None] - s[None], axis=-1)
-    dt = np.linalg.norm(t[:, None] - t[None], axis=-1)
-    compat = (np.abs(ds - dt) < inlier_threshold).astype(np.float32)
-    np.fill_diagonal(compat, 0.0)
+    compat = kernels.length_compatibility(s, t, float(inlier_threshold))
     sc2 = compat * (compat @ compat)  # common compatible neighbours of each compatible pair
     score = sc2.sum(1)
 
@@ -173,7 +182,7 @@ def estimate(
         if len(tri):
             hyps.append(kabsch(s[tri], t[tri]))
     hyps_all = np.concatenate(hyps, axis=0)
-    counts = _count_inliers(hyps_all, s, t, inlier_threshold)
+    counts = kernels.count_inliers(np.ascontiguousarray(hyps_all), s, t, float(inlier_threshold))
     best = hyps_all[int(np.argmax(counts))]
 
     # Refit on the inliers: first at the threshold, then at two thirds of it.

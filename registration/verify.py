@@ -9,6 +9,8 @@ place-recognition answer with the query's features and search structures built o
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +19,7 @@ from scipy.spatial import cKDTree
 from registration.errors import RegistrationInputError
 from registration.features import RegCloud, prepare_for_registration
 from registration.fine_align import fine_align
-from registration.global_align import estimate
+from registration.global_align import GlobalResult, estimate
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,11 @@ class RegistrationConfig:
             step turns a 2-inlier guess into a verified match.
         fitness_distance: a source point counts for the fitness when a target point is this
             close after alignment, metres (None: 1 voxel).
+        fine_candidates: in :func:`verify_candidates`, only this many candidates, those with
+            the most global inliers, are refined and scored in full; the others keep their
+            global estimate (None: all). The re-ranking is by inliers, which the global step
+            already gives, and only the best candidate's pose is answered, so refining the
+            tail of the list only costs time (measured in bench/registration.py).
         seed: RANSAC seed; the same seed gives the same result.
     """
 
@@ -57,6 +64,7 @@ class RegistrationConfig:
     fine_iterations: int = 20
     fine_min_inliers: int = 5
     fitness_distance: float | None = None
+    fine_candidates: int | None = 3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -154,23 +162,40 @@ def register(
     t0 = time.perf_counter()
     src = _as_cloud(source, cfg, "source")
     tgt = _as_cloud(target, cfg, "target")
-    t1 = time.perf_counter()
-    thr = cfg.inlier_threshold if cfg.inlier_threshold is not None else 1.5 * cfg.voxel
+    features_ms = (time.perf_counter() - t0) * 1e3
+    return _finish(src, tgt, _global(src, tgt, cfg), cfg, features_ms)
+
+
+def _threshold(cfg: RegistrationConfig) -> float:
+    return cfg.inlier_threshold if cfg.inlier_threshold is not None else 1.5 * cfg.voxel
+
+
+def _global(src: RegCloud, tgt: RegCloud, cfg: RegistrationConfig) -> tuple[GlobalResult, float]:
+    """The global estimate of ``src -> tgt`` and the milliseconds it took."""
+    t0 = time.perf_counter()
     glob = estimate(
         src.keypoint_xyz,
         tgt.keypoint_xyz,
         src.features,
         tgt.features,
-        inlier_threshold=thr,
+        inlier_threshold=_threshold(cfg),
         max_matches=cfg.max_matches,
         n_seeds=cfg.n_seeds,
         consensus=cfg.consensus,
         ransac_samples=cfg.ransac_samples,
         seed=cfg.seed,
     )
+    return glob, (time.perf_counter() - t0) * 1e3
+
+
+def _finish(src: RegCloud, tgt: RegCloud, stage: tuple[GlobalResult, float],
+            cfg: RegistrationConfig, features_ms: float, refine: bool = True) -> RegistrationResult:
+    """Refine a global estimate (``refine`` and enough inliers) and score the transform."""
+    glob, global_ms = stage
+    thr = _threshold(cfg)
     t2 = time.perf_counter()
     transform = glob.transform
-    if cfg.fine_method != "none" and glob.inliers >= max(3, cfg.fine_min_inliers):
+    if refine and cfg.fine_method != "none" and glob.inliers >= max(3, cfg.fine_min_inliers):
         dmax = cfg.fine_max_distance if cfg.fine_max_distance is not None else 2.0 * cfg.voxel
         transform = fine_align(
             src,
@@ -195,8 +220,8 @@ def register(
         inliers = 0
     t4 = time.perf_counter()
     ms = {
-        "features": (t1 - t0) * 1e3,
-        "global": (t2 - t1) * 1e3,
+        "features": features_ms,
+        "global": global_ms,
         "fine": (t3 - t2) * 1e3,
         "score": (t4 - t3) * 1e3,
     }
@@ -206,7 +231,7 @@ def register(
         inliers=inliers,
         rmse=rmse,
         correspondences=glob.correspondences,
-        time_ms=(t4 - t0) * 1e3,
+        time_ms=sum(ms.values()),
         stages_ms=ms,
     )
 
@@ -215,6 +240,7 @@ def verify_candidates(
     query: np.ndarray | RegCloud,
     candidates: list[RegCloud],
     config: RegistrationConfig | None = None,
+    workers: int = 1,
 ) -> list[RegistrationResult]:
     """Register a query against each of a place-recognition answer's candidates.
 
@@ -225,10 +251,16 @@ def verify_candidates(
     frame (the query's pose in the candidate frame), as ``register(query, candidate)`` would.
     ``fitness`` is the fraction of the *candidate's* points the aligned query explains.
 
+    A cascade: every candidate gets the global estimate; only the ``config.fine_candidates``
+    with the most global inliers are refined by the fine step (see :class:`RegistrationConfig`).
+
     Args:
         query: raw (N, 3) points or a prepared cloud.
         candidates: prepared clouds (e.g. :meth:`RegCloud.from_compact` of stored entries).
         config: settings; default :class:`RegistrationConfig`.
+        workers: threads registering candidates side by side (the compiled loops, BLAS and
+            small_gicp release the GIL; limit numpy's BLAS to one thread per worker, see
+            :func:`limit_blas_threads`).
 
     Returns:
         One :class:`RegistrationResult` per candidate, in the candidates' order; the query's
@@ -238,22 +270,56 @@ def verify_candidates(
     t0 = time.perf_counter()
     q = _as_cloud(query, cfg, "query")
     prep_ms = (time.perf_counter() - t0) * 1e3
+    if not candidates:
+        return []
+    _target_tree(q)  # the query's shared structures, built before threads read them
+    with _pool(workers, len(candidates)) as run:
+        stages = run(lambda c: _global(c, q, cfg), candidates)
+        order = sorted(range(len(candidates)), key=lambda i: -stages[i][0].inliers)
+        fine = set(order if cfg.fine_candidates is None else order[: cfg.fine_candidates])
+        if cfg.fine_method != "none" and fine:
+            from registration.fine_align import prepare_target
+
+            prepare_target(q, cfg.fine_method)
+        results = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=i in fine),
+                      list(range(len(candidates))))
     out = []
-    for i, cand in enumerate(candidates):
-        r = register(cand, q, cfg)
-        inv = np.linalg.inv(r.transform)
+    for i, r in enumerate(results):
         extra = prep_ms if i == 0 else 0.0
-        stages = dict(r.stages_ms)
-        stages["features"] += extra
+        stages_ms = dict(r.stages_ms)
+        stages_ms["features"] += extra
         out.append(
             RegistrationResult(
-                transform=inv,
+                transform=np.linalg.inv(r.transform),
                 fitness=r.fitness,
                 inliers=r.inliers,
                 rmse=r.rmse,
                 correspondences=r.correspondences,
                 time_ms=r.time_ms + extra,
-                stages_ms=stages,
+                stages_ms=stages_ms,
             )
         )
     return out
+
+
+@contextmanager
+def _pool(workers: int, n: int):
+    """``run(fn, items) -> list`` in order: in this thread, or on ``workers`` threads."""
+    if workers <= 1 or n <= 1:
+        yield lambda fn, items: [fn(x) for x in items]
+        return
+    with ThreadPoolExecutor(max_workers=min(workers, n), thread_name_prefix="rpr-register") as pool:
+        yield lambda fn, items: list(pool.map(fn, items))
+
+
+def limit_blas_threads(threads: int = 1) -> None:
+    """Cap numpy's BLAS (OpenBLAS) thread team for this process.
+
+    Registration multiplies small matrices (1000 x 33 features, <= 600 x 600 compatibility):
+    OpenBLAS's threads cost more to wake than the product, and on a busy 2-core machine they
+    spin against the work (measured: a query's global estimates 2x slower, its feature matches
+    3x). The service and the CLIs call this once at start; it is process-wide (threadpoolctl).
+    """
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=int(threads), user_api="blas")

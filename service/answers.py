@@ -40,12 +40,14 @@ def pose_of(matrix: np.ndarray) -> Pose:
                 orientation=Orientation(qw=qw, qx=qx, qy=qy, qz=qz, yaw=yaw_from_quaternion(qw, qx, qy, qz)))
 
 
-def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: int) -> Verified:
+def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: int,
+                   threads: int = 1) -> Verified:
     """Register the query against its top ``verify_k`` matches and re-rank them (CPU work)."""
     from index.verification import verify
 
     head = matches[:verify_k]
-    verdict = verify(index, raw, [m.id for m in head], calibration=index.calibration)
+    verdict = verify(index, raw, [m.id for m in head], calibration=index.calibration,
+                     workers=threads)
     by_id = {m.id: m for m in head}
     checked = []
     for c in verdict.candidates:

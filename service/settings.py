@@ -8,18 +8,21 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import yaml
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
 from model.errors import ConfigError
 
 # The file chosen by load_settings(); a context variable so concurrent loads do not interfere.
 _SETTINGS_FILE: ContextVar[Path | None] = ContextVar("rpr_settings_file", default=None)
+# A browser origin: scheme, host, optional port, nothing after (CORS compares them exactly).
+_ORIGIN = re.compile(r"https?://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+)(:\d{1,5})?/?")
 
 
 class _FileSource(PydanticBaseSettingsSource):
@@ -89,9 +92,17 @@ class ServiceSettings(BaseSettings):
     encode_workers: int = Field(default_factory=lambda: default_encode_workers(), ge=1, le=64,
                                 description="encoder calls running side by side (default: the cores, at most 8)")
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads inside each encoder call")
+    verify_threads: int = Field(2, ge=1, le=64, description="threads registering one request's "
+                                "candidates side by side (POST /localize with verify=true)")
     admin_key: SecretStr | None = Field(None, description="enables POST /admin/reload")
+    reload_root: Path | None = Field(None, description="the folder /admin/reload may open indexes "
+                                     "under; default: the folder holding index_dir")
     log_level: str = "INFO"
     log_json: bool = True
+    # NoDecode: RPR_CORS_ORIGINS is a comma-separated list, not JSON (see _origins)
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="browser origins allowed to call the API (CORS), "
+        "e.g. https://dash.example:8443; none by default; '*' allows any")
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
@@ -104,6 +115,18 @@ class ServiceSettings(BaseSettings):
         v = v.upper()
         if v not in ("DEBUG", "INFO", "WARNING", "ERROR"):
             raise ValueError(f"expected DEBUG, INFO, WARNING or ERROR, found {v!r}")
+        return v
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _origins(cls, v: Any) -> Any:
+        if isinstance(v, str):  # from the environment: "https://a.example,https://b.example"
+            v = [part for part in (p.strip() for p in v.split(",")) if part]
+        if isinstance(v, list):
+            for origin in v:
+                if origin != "*" and not _ORIGIN.fullmatch(str(origin)):
+                    raise ValueError(f"expected origins like https://host[:port] (no path) or '*', found {origin!r}")
+            return [str(o).rstrip("/") for o in v]
         return v
 
     @field_validator("admin_key")

@@ -91,7 +91,8 @@ async def _checked(rt: Any, index: Any, scan: PreparedScan, matches: list[Match]
     """The matches cut to ``top_k``, and their verification where asked and possible."""
     if not verify:
         return matches[:top_k], None
-    verified = await rt.run(verify_matches, index, scan.raw, matches, verify_k)
+    verified = await rt.run(verify_matches, index, scan.raw, matches, verify_k,
+                            rt.settings.verify_threads)
     return matches, Verified(**{**verified.__dict__, "matches": verified.matches[:top_k]})
 
 
