@@ -10,9 +10,11 @@ free and the figures measure the service and the encoder, not the raw-scan prepr
     .venv/bin/python bench/load.py --requests 300  # quicker
     .venv/bin/python bench/load.py --configs default   # only the service's default settings
 
-Two server configurations are compared in one run: ``default`` (one single-threaded encoder
-worker per core) and ``one-worker`` (one encoder worker using every core, the lowest latency
-for a lone request). The top-level figures of load.json are the default configuration's.
+Configurations compared in one run (the first is reported at the top of load.json):
+``verify`` (the service's defaults: one single-threaded encoder worker per core, and every
+answer verified by registering its top 10 candidates), ``no-verify`` (the same server, requests
+with ``verify=false``: the descriptor-only fast path) and ``one-worker`` (one encoder worker
+using every core, no verification: the lowest latency for a lone request; not run by default).
 
 Targets (issue 5): c1_p50_ms <= 1.5 x the encoder's own batch-1 time + 10 ms;
 c16_rps >= 1.5 x c1_rps; no errors and no 5xx other than deliberate 503s.
@@ -35,10 +37,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "bench" / "results" / "load.json"
-CONFIGS = {
-    "default": {},
-    "one-worker": {"RPR_ENCODE_WORKERS": "1", "RPR_TORCH_THREADS": str(os.cpu_count() or 1)},
+# name -> (server environment, query parameters of every request)
+CONFIGS: dict[str, tuple[dict, dict]] = {
+    "verify": ({}, {}),
+    "no-verify": ({}, {"verify": "false"}),
+    "one-worker": ({"RPR_ENCODE_WORKERS": "1", "RPR_TORCH_THREADS": str(os.cpu_count() or 1)},
+                   {"verify": "false"}),
 }
+DEFAULT_CONFIGS = "verify,no-verify"
 
 
 def encoder_batch1_ms(bodies: list[bytes], reps: int) -> float:
@@ -69,7 +75,8 @@ def _batch_stats(text: str) -> tuple[float, float, float]:
             value("rpr_encode_seconds_sum"))
 
 
-async def run_level(url: str, bodies: list[bytes], concurrency: int, n: int) -> dict:
+async def run_level(url: str, bodies: list[bytes], concurrency: int, n: int,
+                    params: dict | None = None) -> dict:
     """``n`` requests from ``concurrency`` workers; latency percentiles, rate and failures."""
     import httpx
 
@@ -84,7 +91,8 @@ async def run_level(url: str, bodies: list[bytes], concurrency: int, n: int) -> 
                 next_i += 1
                 t = time.perf_counter()
                 try:
-                    r = await client.post("/localize", params={"format": "oxford", "top_k": 5},
+                    r = await client.post("/localize", params={"format": "oxford", "top_k": 5,
+                                                               **(params or {})},
                                           content=bodies[i % len(bodies)],
                                           headers={"content-type": "application/octet-stream"})
                     statuses.append(r.status_code)
@@ -118,13 +126,14 @@ def serve_and_load(index_dir: Path, bodies: list[bytes], args, name: str) -> dic
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = start_server(index_dir, port, args.work / f"bench_server_{name}.log", CONFIGS[name])
+    env, params = CONFIGS[name]
+    proc = start_server(index_dir, port, args.work / f"bench_server_{name}.log", env)
     levels = {}
     try:
         wait_ready(url, proc)
         for c in (int(x) for x in args.levels.split(",")):
-            asyncio.run(run_level(url, bodies, c, min(4 * c, 32)))  # warm the connections
-            levels[c] = asyncio.run(run_level(url, bodies, c, args.requests))
+            asyncio.run(run_level(url, bodies, c, min(4 * c, 32), params))  # warm the connections
+            levels[c] = asyncio.run(run_level(url, bodies, c, args.requests, params))
             lv = levels[c]
             print(f"c={c}: {lv['rps']:.1f} req/s, p50 {lv['p50_ms']:.1f} ms, p99 {lv['p99_ms']:.1f} ms, "
                   f"mean batch {lv['mean_batch'] or 0:.2f} ({lv['server_encode_ms'] or 0:.0f} ms per call), "
@@ -141,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--levels", default="1,4,16")
     p.add_argument("--work", type=Path, default=ROOT / "demo", help="the demo's work folder")
     p.add_argument("--out", type=Path, default=RESULTS)
-    p.add_argument("--configs", default=",".join(CONFIGS),
+    p.add_argument("--configs", default=DEFAULT_CONFIGS,
                    help=f"server configurations to compare, first one reported at the top ({', '.join(CONFIGS)})")
     args = p.parse_args(argv)
     import logging
@@ -158,9 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.configs.split(","):
         if name not in CONFIGS:
             p.error(f"unknown configuration {name!r}; expected some of {', '.join(CONFIGS)}")
-        print(f"-- configuration {name}: {CONFIGS[name] or 'service defaults'}", flush=True)
+        print(f"-- configuration {name}: environment {CONFIGS[name][0] or 'service defaults'}, "
+              f"query {CONFIGS[name][1] or 'defaults'}", flush=True)
         runs[name] = serve_and_load(index_dir, bodies, args, name)
 
+    print(f"\nload average at the end: {os.getloadavg()[0]:.1f} ({os.cpu_count()} cores)")
     print(f"\n{'config':>10} {'concurrency':>11} {'requests':>8} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'batch':>6} {'errors':>6} {'503':>5}")
     for name, levels in runs.items():
@@ -170,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     first = next(iter(runs))
     levels = runs[first]
     result: dict = {"encoder_batch1_ms": enc_ms, "requests_per_level": args.requests, "config": first,
-                    "configs": {name: {"settings": CONFIGS[name],
+                    "configs": {name: {"settings": CONFIGS[name][0], "query_params": CONFIGS[name][1],
                                        **{f"c{c}_{k}": lv[k] for c, lv in lv_.items()
                                           for k in ("rps", "p50_ms", "p99_ms", "mean_batch", "errors")},
                                        "c16_vs_c1_rps": (lv_[16]["rps"] / lv_[1]["rps"]
@@ -184,7 +195,10 @@ def main(argv: list[str] | None = None) -> int:
                   "other_5xx"):
             result[f"c{c}_{k}"] = lv[k]
     result["errors"] = sum(lv["errors"] for levels_ in runs.values() for lv in levels_.values())
-    if 1 in levels and 16 in levels:
+    # issue 5's targets are about the descriptor path: judge them on it where it ran
+    base = runs.get("no-verify", levels)
+    if 1 in base and 16 in base:
+        levels = base
         result["targets"] = {
             "c1_p50_ms_max": 1.5 * enc_ms + 10, "c1_p50_ok": levels[1]["p50_ms"] <= 1.5 * enc_ms + 10,
             "c16_rps_min": 1.5 * levels[1]["rps"], "c16_rps_ok": levels[16]["rps"] >= 1.5 * levels[1]["rps"],
