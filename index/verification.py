@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +29,7 @@ from registration import prepare as prepare_registration
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py). Calibrate a
 # map to replace it by its own fit.
-DEFAULT_CALIBRATION = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
+DEFAULT_CALIBRATION: dict[str, Any] = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
                        "target_precision": None, "samples": 0}
 AMBIGUOUS_DISTANCE_M = 10.0  # two verified candidates farther apart than this disagree on the place
 
@@ -65,7 +66,7 @@ def record_pose(record: SubmapRecord) -> np.ndarray | None:
         c, s = math.cos(record.yaw), math.sin(record.yaw)
         rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     else:
-        w, x, y, z = record.qw, record.qx, record.qy, record.qz
+        w, x, y, z = (float(v or 0.0) for v in (record.qw, record.qx, record.qy, record.qz))
         rot = np.array([
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
             [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

@@ -53,7 +53,7 @@ class Match(Submap):
     rank: int = Field(description="1 for the best match (after re-ranking where verified)")
     score: float = Field(description="inner product of unit descriptors, in [-1, 1]")
     distance: float = Field(description="Euclidean distance between the descriptors, in [0, 2]")
-    check: Check | None = Field(None, description="registration of this candidate (verified answers)")
+    check: Check | None = Field(default=None, description="registration of this candidate (verified answers)")
 
 
 class Pose(BaseModel):
@@ -81,13 +81,13 @@ class Answer(BaseModel):
     position: Position = Field(description="the matched entry's stored position")
     orientation: Orientation
     status: Status = "unverified"
-    confidence: float | None = Field(None, description="in [0, 1]; None where unverified")
-    pose: Pose | None = Field(None, description="the scan's pose in the map (matched or ambiguous "
+    confidence: float | None = Field(default=None, description="in [0, 1]; None where unverified")
+    pose: Pose | None = Field(default=None, description="the scan's pose in the map (matched or ambiguous "
                               "answers on metric entries only)")
     fitness: float | None = None
     inliers: int | None = None
     scale: Literal["metric", "normalised"] | None = Field(
-        None, description="normalised: the entry is a benchmark-form submap, registered up to its "
+        default=None, description="normalised: the entry is a benchmark-form submap, registered up to its "
         "stored scale, so no metric pose is given")
 
 
