@@ -1,10 +1,10 @@
 """Load benchmark of the HTTP service: latency and throughput at concurrency 1, 4 and 16.
 
 Starts ``rpr-serve`` on loopback in a subprocess over the demo's small simulated map (built by
-``service.demo`` into ./demo, reused when present), then sends a bounded number of
-``POST /localize`` requests per concurrency level with httpx. The query clouds are the
-held-out run's submaps (benchmark form, 98 KB each, so parsing and preprocessing are nearly
-free and the figures measure the service and the encoder, not the raw-scan preprocessing).
+``service.demo`` into ./demo, reused when present: a map of raw scans), then sends a bounded
+number of ``POST /localize`` requests per concurrency level with httpx. The queries are the
+held-out run's raw HDL-64E scans (KITTI ``.bin``, ~2 MB each), as a vehicle sends them, so the
+figures include parsing, preprocessing and, where on, verification.
 
     .venv/bin/python bench/load.py                 # table + bench/results/load.json
     .venv/bin/python bench/load.py --requests 300  # quicker
@@ -50,12 +50,15 @@ DEFAULT_CONFIGS = "verify,no-verify"
 def encoder_batch1_ms(bodies: list[bytes], reps: int) -> float:
     """Median time of ``Encoder.encode`` on one of the query clouds, in this process.
 
-    The same clouds the requests carry: the encoder's cost depends on the cloud's geometry.
+    The same scans the requests carry, prepared as the service prepares them: the encoder's
+    cost depends on the cloud's geometry.
     """
     from model.encoder import Encoder
+    from model.io import read_scan
+    from model.preprocess import prepare
 
     enc = Encoder.from_pretrained(weights=None)
-    clouds = [np.frombuffer(b, dtype="<f8").reshape(-1, 3).copy() for b in bodies]
+    clouds = [prepare(read_scan(b, "kitti")) for b in bodies[:reps]]
     enc.encode(clouds[0][None])
     times = []
     for i in range(reps):
@@ -91,7 +94,7 @@ async def run_level(url: str, bodies: list[bytes], concurrency: int, n: int,
                 next_i += 1
                 t = time.perf_counter()
                 try:
-                    r = await client.post("/localize", params={"format": "oxford", "top_k": 5,
+                    r = await client.post("/localize", params={"format": "kitti", "top_k": 5,
                                                                **(params or {})},
                                           content=bodies[i % len(bodies)],
                                           headers={"content-type": "application/octet-stream"})
@@ -159,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     from service.demo import prepare_demo
 
     dataset, index_dir, query_run = prepare_demo(args.work)
-    bodies = [f.read_bytes() for f in sorted((dataset / query_run / "pointcloud_20m").glob("*.bin"))]
+    from datasets.layout import read_scan_poses
+    from service.demo import spread
+
+    bodies = [sp.path.read_bytes() for sp in spread(read_scan_poses(dataset / query_run), 40)]
     enc_ms = encoder_batch1_ms(bodies, reps=30)
     print(f"encoder batch-1: {enc_ms:.1f} ms (median of 30, in this process)", flush=True)
 
@@ -187,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
                                        "c16_vs_c1_rps": (lv_[16]["rps"] / lv_[1]["rps"]
                                                          if 1 in lv_ and 16 in lv_ else None)}
                                 for name, lv_ in runs.items()},
-                    "query": "held-out run's benchmark-form submaps, oxford format",
+                    "query": "held-out run's raw HDL-64E scans, KITTI format",
                     "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                 "loadavg_at_end": os.getloadavg()}}
     for c, lv in levels.items():

@@ -1,14 +1,17 @@
-"""The demo: simulate a small town, map it, serve it, localise scans from another drive.
+"""The demo: simulate a small town, map it from raw scans, serve it, localise another drive.
 
 ``python -m service.demo`` (or ``make demo``):
 
-1. simulates the small town (``sim.synth``) into ``./demo/map`` (kept for re-runs),
-2. builds an index from every run but the last (``./demo/index``),
+1. simulates the small town (``sim.synth``) into ``./demo/map`` with a raw HDL-64E scan every
+   2 m along every run (kept for re-runs),
+2. builds an index of the raw scans of every run but the last (``./demo/index``): each entry
+   a single scan in its own sensor frame with its 6-DoF pose, as a vehicle records them,
 3. starts ``rpr-serve`` on a free loopback port in a subprocess,
-4. posts scans of the last run, driven on its own route and so at other headings: raw single
-   KITTI scans as the sensor gives them, then the run's accumulated 20 m submaps (what a
-   vehicle that keeps a local map of its last 20 m would send, and what the map is made of),
-5. prints true and answered positions, the error and the rank of the first match within 25 m,
+4. posts 20 raw scans spread along the last run, driven on its own route and so partly the
+   other way round, exactly as the sensor gives them (KITTI ``.bin``),
+5. prints, per scan, the true and answered positions, the rank of the first entry within 5 m,
+   the heading difference to the nearest mapped scan, the verified status and the error of the
+   verified 6-DoF pose; then R@1 within 5 m and the pose errors,
 6. stops the server.
 """
 
@@ -27,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-TRUE_MATCH_M = 25.0  # the benchmark's radius for a correct place
+TRUE_MATCH_M = 5.0  # a scan-to-scan answer is right within 5 m (issue 11's revisit protocol)
+SCAN_SPACING_M = 2.0  # metres between the simulated raw scans of every run
+QUERY_COUNT = 20
 
 
 def _free_port() -> int:
@@ -41,44 +46,57 @@ def _angle_deg(a: float, b: float) -> float:
 
 
 def prepare_demo(work: Path, seed: int = 0, rebuild: bool = False) -> tuple[Path, Path, str]:
-    """Simulate (once) and index the mapped runs; returns (dataset, index folder, query run)."""
-    from datasets.layout import DATASET_JSON
+    """Simulate (once) and index the mapped runs' raw scans; returns (dataset, index, query run)."""
+    from datasets.layout import DATASET_JSON, SCAN_DIR, read_scan_poses
     from index.build import build_index
     from model.encoder import Encoder
     from sim.synth import synthesize
 
     dataset = work / "map"
-    if rebuild or not (dataset / DATASET_JSON).is_file():
-        print(f"simulating the small town into {dataset} (about a minute or two) ...", flush=True)
-        summary = synthesize(dataset, size="small", seed=seed, overwrite=True)
-        print(f"  {summary['submaps']} submaps in {summary['runs']} runs, {summary['raw_scans']} raw "
-              f"scans, {summary['seconds']} s", flush=True)
-    runs = sorted(p.parent.name for p in dataset.glob("*/pointcloud_locations_20m.csv"))
+    marker = dataset / ".demo-scans"  # a town simulated by an older demo has no dense scans
+    if rebuild or not (dataset / DATASET_JSON).is_file() or not marker.is_file():
+        print(f"simulating the small town into {dataset}, a raw scan every {SCAN_SPACING_M:.0f} m "
+              "(a few minutes) ...", flush=True)
+        summary = synthesize(dataset, size="small", seed=seed, overwrite=True, scan_spacing=SCAN_SPACING_M,
+                             progress=True)
+        marker.write_text(f"scan_spacing={SCAN_SPACING_M}\n")
+        print(f"  {summary['raw_scans']} raw scans in {summary['runs']} runs, {summary['seconds']} s", flush=True)
+    runs = sorted({p.parent.name for p in dataset.glob("*/scan_poses.csv")})
     if len(runs) < 2:
-        raise SystemExit(f"{dataset}: expected at least two runs, found {runs}")
+        raise SystemExit(f"{dataset}: expected at least two runs with raw scans, found {runs}")
     query_run, map_runs = runs[-1], runs[:-1]
     index_dir = work / "index"
     encoder = Encoder.from_pretrained(weights=None)
-    if not rebuild and _index_fits(index_dir, encoder, map_runs):
+    map_dir = work / "map_scans"  # a plain scan folder (poses.csv) over the mapped runs' scans
+    if not rebuild and _index_fits(index_dir, encoder, map_runs, map_dir):
         print(f"reusing the index in {index_dir} (runs {', '.join(map_runs)}, weights {encoder.source})")
         return dataset, index_dir, query_run
-    map_dir = work / "map_runs"
     if map_dir.exists():
         shutil.rmtree(map_dir)
     map_dir.mkdir(parents=True)
-    for run in map_runs:  # only the submap files: the query run and raw scans stay out of the map
-        (map_dir / run).mkdir()
-        shutil.copy2(dataset / run / "pointcloud_locations_20m.csv", map_dir / run)
-        shutil.copytree(dataset / run / "pointcloud_20m", map_dir / run / "pointcloud_20m")
-    print(f"building the index of runs {', '.join(map_runs)} with weights {encoder.source} "
-          f"({encoder.weights_digest[:12]}) ...", flush=True)
-    stats = build_index(map_dir, index_dir, encoder, progress=False)
-    print(f"  {stats.get('count')} submaps indexed ({stats.get('kind')})", flush=True)
+    rows = ["file,run,timestamp,x,y,z,qw,qx,qy,qz"]
+    for run in map_runs:  # the query run stays out of the map
+        (map_dir / run).symlink_to((dataset / run / SCAN_DIR).resolve(), target_is_directory=True)
+        for sp in read_scan_poses(dataset / run):
+            qw, qx, qy, qz = _quaternion(sp.rotation)
+            rows.append(f"{run}/{sp.path.name},{run},{sp.timestamp},{sp.x:.4f},{sp.y:.4f},{sp.z:.4f},"
+                        f"{qw:.8f},{qx:.8f},{qy:.8f},{qz:.8f}")
+    (map_dir / "poses.csv").write_text("\n".join(rows) + "\n")
+    print(f"building the index of the {len(rows) - 1} raw scans of runs {', '.join(map_runs)} with weights "
+          f"{encoder.source} ({encoder.weights_digest[:12]}) ...", flush=True)
+    stats = build_index(map_dir, index_dir, encoder, progress=True)
+    print(f"  {stats.get('count')} scans indexed ({stats.get('kind')}), {stats.get('total_s')} s", flush=True)
     return dataset, index_dir, query_run
 
 
-def _index_fits(index_dir: Path, encoder, runs: list[str]) -> bool:
-    """An index already built from these runs with this encoder's weights."""
+def _quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    from index.records import quaternion_from_matrix
+
+    return quaternion_from_matrix(rotation)
+
+
+def _index_fits(index_dir: Path, encoder, runs: list[str], map_dir: Path) -> bool:
+    """An index already built from ``map_dir`` (these runs) with this encoder's weights."""
     from index.store import MapIndex
     from model.errors import RprError
 
@@ -87,7 +105,8 @@ def _index_fits(index_dir: Path, encoder, runs: list[str]) -> bool:
     try:
         with MapIndex.open(index_dir, expected_spec=encoder.spec,
                            expected_weights_digest=encoder.weights_digest) as idx:
-            return sorted(idx.info().get("runs") or []) == sorted(runs)
+            return (sorted(idx.info().get("runs") or []) == sorted(runs)
+                    and idx.manifest.get("sources") == [str(map_dir.resolve())])
     except RprError:
         return False
 
@@ -129,11 +148,21 @@ class Query:
 
     label: str
     path: Path
-    east: float
-    north: float
-    yaw: float | None  # radians, None where unknown
-    fmt: str
-    preprocessed: bool
+    pose: np.ndarray  # 4x4 sensor-to-map, the ground truth
+    fmt: str = "kitti"
+    preprocessed: bool = False  # already in benchmark form (tests post such clouds)
+
+    @property
+    def east(self) -> float:
+        return float(self.pose[0, 3])
+
+    @property
+    def north(self) -> float:
+        return float(self.pose[1, 3])
+
+    @property
+    def yaw(self) -> float:
+        return math.atan2(self.pose[1, 0], self.pose[0, 0])
 
 
 def spread(items: list, limit: int) -> list:
@@ -147,16 +176,13 @@ def raw_scan_queries(dataset: Path, run: str, limit: int) -> list[Query]:
     """The run's raw single scans (KITTI format, sensor frame, need preprocessing)."""
     from datasets.layout import read_scan_poses
 
-    return [Query(str(p.timestamp), p.path, p.x, p.y, p.yaw, "kitti", False)
-            for p in spread(read_scan_poses(dataset / run), limit)]
+    return [Query(str(p.timestamp), p.path, p.matrix) for p in spread(read_scan_poses(dataset / run), limit)]
 
 
-def submap_queries(dataset: Path, run: str, limit: int) -> list[Query]:
-    """The run's accumulated 20 m submaps (benchmark form, oxford format)."""
-    from datasets.layout import read_run
-
-    return [Query(str(s.timestamp), s.path, s.easting, s.northing, s.heading, "oxford", True)
-            for s in spread(read_run(dataset / run), limit)]
+def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(truth) @ estimate
+    angle = math.degrees(math.acos(float(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    return float(np.linalg.norm(d[:3, 3])), angle
 
 
 def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
@@ -169,7 +195,7 @@ def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
         stored = idx.records()
     pos = np.array([[r.x, r.y] for r in stored])  # x = easting, y = northing, as the scan poses
     rows = []
-    with httpx.Client(base_url=url, timeout=60) as client:
+    with httpx.Client(base_url=url, timeout=120) as client:
         for q in queries:
             r = client.post("/localize", params={"format": q.fmt, "top_k": 25,
                                                  "preprocessed": str(q.preprocessed).lower()},
@@ -179,16 +205,20 @@ def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
                 rows.append({"scan": q.label, "error": r.json()["error"]["code"]})
                 continue
             body = r.json()
-            ans = body["answer"]["position"]
+            answer = body["answer"]
+            ans = answer["position"]
             dists = [math.hypot(m["position"]["x"] - q.east, m["position"]["y"] - q.north)
                      for m in body["matches"]]
             rank = next((i + 1 for i, d in enumerate(dists) if d <= TRUE_MATCH_M), None)
             nearest = stored[int(np.argmin(np.hypot(pos[:, 0] - q.east, pos[:, 1] - q.north)))]
+            pose_err = (_pose_error(np.asarray(answer["pose"]["matrix"]), q.pose)
+                        if answer.get("pose") else None)
             rows.append({
                 "scan": q.label, "true": (q.east, q.north), "answer": (ans["x"], ans["y"]),
                 "error_m": math.hypot(ans["x"] - q.east, ans["y"] - q.north), "rank": rank,
                 "nearest_m": math.hypot(nearest.x - q.east, nearest.y - q.north),
-                "heading_deg": None if nearest.yaw is None or q.yaw is None else _angle_deg(q.yaw, nearest.yaw),
+                "heading_deg": None if nearest.yaw is None else _angle_deg(q.yaw, nearest.yaw),
+                "status": answer.get("status", "?"), "pose_error": pose_err,
                 "ms": body["timings_ms"]["total"],
             })
     return rows
@@ -196,33 +226,42 @@ def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
 
 def print_table(rows: list[dict], title: str) -> None:
     print(f"\n{title}")
-    print(f"{'scan':>18} {'true E, N (m)':>17} {'answer E, N (m)':>17} {'error m':>8} "
-          f"{'rank<=25m':>9} {'map dist m':>10} {'d-heading':>9} {'ms':>6}")
+    print(f"{'scan':>17} {'true E, N (m)':>15} {'answer E, N (m)':>15} {'rank<=5m':>8} {'map m':>6} "
+          f"{'d-head':>6} {'status':>9} {'pose err':>13} {'ms':>5}")
     for r in rows:
         if "error" in r:
-            print(f"{r['scan']:>18} refused: {r['error']}")
+            print(f"{r['scan']:>17} refused: {r['error']}")
             continue
         rank = "-" if r["rank"] is None else str(r["rank"])
-        head = "?" if r["heading_deg"] is None else f"{r['heading_deg']:.0f} deg"
-        print(f"{r['scan']:>18} {r['true'][0]:>8.1f},{r['true'][1]:>7.1f}  "
-              f"{r['answer'][0]:>8.1f},{r['answer'][1]:>7.1f}  {r['error_m']:>8.1f} {rank:>9} "
-              f"{r['nearest_m']:>10.1f} {head:>9} {r['ms']:>6.0f}")
+        head = "?" if r["heading_deg"] is None else f"{r['heading_deg']:.0f}"
+        err = "-" if r["pose_error"] is None else f"{r['pose_error'][0]:.2f}m {r['pose_error'][1]:.1f}d"
+        print(f"{r['scan']:>17} {r['true'][0]:>7.1f},{r['true'][1]:>6.1f}  {r['answer'][0]:>7.1f},"
+              f"{r['answer'][1]:>6.1f}  {rank:>8} {r['nearest_m']:>6.1f} {head:>6} {r['status']:>9} "
+              f"{err:>13} {r['ms']:>5.0f}")
     done = [r for r in rows if "error" not in r]
-    if done:
-        near = [r for r in done if r["nearest_m"] <= TRUE_MATCH_M]  # places the map has seen
-        hits = sum(1 for r in near if r["rank"] == 1)
-        print(f"\n{len(done)} queries; {len(near)} have a mapped place within {TRUE_MATCH_M:.0f} m; "
-              f"of those {hits} answered within {TRUE_MATCH_M:.0f} m at rank 1, "
-              f"{sum(1 for r in near if r['rank'] is not None)} within the top 25. "
-              f"Median error {np.median([r['error_m'] for r in done]):.1f} m.")
+    if not done:
+        return
+    near = [r for r in done if r["nearest_m"] <= TRUE_MATCH_M]  # places the map has seen
+    opposite = [r for r in near if r["heading_deg"] is not None and r["heading_deg"] > 135]
+    hits = sum(1 for r in near if r["rank"] == 1)
+    print(f"\n{len(done)} raw scans; {len(near)} have a mapped scan within {TRUE_MATCH_M:.0f} m "
+          f"({len(opposite)} of them driven the other way). R@1 ({TRUE_MATCH_M:.0f} m): {hits} of {len(near)}"
+          f" ({sum(1 for r in opposite if r['rank'] == 1)} of {len(opposite)} opposite); within the top 25: "
+          f"{sum(1 for r in near if r['rank'] is not None)}.")
+    posed = [r["pose_error"] for r in done if r["pose_error"] is not None]
+    statuses = {s: sum(1 for r in done if r["status"] == s) for s in ("matched", "ambiguous", "unknown")}
+    print(f"verified: {statuses}; verified pose error median "
+          + (f"{np.median([e[0] for e in posed]):.2f} m, {np.median([e[1] for e in posed]):.2f} deg "
+             f"over {len(posed)} answers with a pose" if posed else "- (no verified pose)")
+          + f"; median latency {np.median([r['ms'] for r in done]):.0f} ms.")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, default=Path("demo"), help="work folder (default ./demo)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--queries", type=int, default=8,
-                   help="raw scans, and then submaps, to send (default 8 of each)")
+    p.add_argument("--queries", type=int, default=QUERY_COUNT,
+                   help=f"raw scans to send, spread along the query run (default {QUERY_COUNT})")
     p.add_argument("--rebuild", action="store_true", help="simulate the town again")
     args = p.parse_args(argv)
 
@@ -238,13 +277,11 @@ def main(argv: list[str] | None = None) -> int:
     proc = start_server(index_dir, port, log_path)
     try:
         ready = wait_ready(url, proc)
-        print(f"ready: index {ready['index_id']}, weights {ready['weights_source']} "
+        weights = ready.get("weights_source") or ready.get("weights_digest", "")[:12]
+        print(f"ready: index {ready['index_id']}, weights {weights} "
               f"({ready['weights_digest'][:12]}); querying run {query_run}, not in the map", flush=True)
         print_table(run_queries(url, raw_scan_queries(dataset, query_run, args.queries), index_dir),
-                    f"Raw single scans of run {query_run} (KITTI format, preprocessed by the service):")
-        print_table(run_queries(url, submap_queries(dataset, query_run, args.queries), index_dir),
-                    f"Accumulated 20 m submaps of run {query_run} (benchmark form, as the map is made of):")
-        weights = ready["weights_source"]
+                    f"Raw single scans of run {query_run} (KITTI format, as the sensor gives them):")
         print(f"\nweights: {weights} (digest {ready['weights_digest'][:12]})")
         if str(weights).startswith("seeded-init"):
             print("(untrained, seeded network: no trained weights are packaged, so the answers are only "

@@ -8,6 +8,7 @@ import threading
 import time
 
 import httpx
+import numpy as np
 import pytest
 import uvicorn
 
@@ -117,23 +118,29 @@ def test_demo_queries_find_rotated_places_and_rank_them(serve, index_dirs, tmp_p
     for i in (1, 5):
         path = tmp_path / f"{i}.bin"
         path.write_bytes(oxford_bytes(rotate_z(place_cloud(i), 1.0 + i)))
-        queries.append(Query(str(i), path, east=20.0 * i, north=5.0, yaw=None, fmt="oxford",
-                             preprocessed=True))
+        pose = np.eye(4)
+        pose[:2, 3] = (20.0 * i, 5.0)
+        queries.append(Query(str(i), path, pose, fmt="oxford", preprocessed=True))
     bad = tmp_path / "bad.bin"
     bad.write_bytes(b"\0" * 10)
-    queries.append(Query("bad", bad, 0.0, 0.0, None, "oxford", True))
+    queries.append(Query("bad", bad, np.eye(4), "oxford", True))
     rows = run_queries(serve(), queries, index_dirs[0])
     assert [r["rank"] for r in rows[:2]] == [1, 1]
     assert all(r["error_m"] == 0.0 and r["nearest_m"] == 0.0 for r in rows[:2])
+    assert all(r["status"] in ("matched", "ambiguous", "unknown") for r in rows[:2])
     assert rows[2] == {"scan": "bad", "error": "scan_format"}
 
 
-def test_demo_reads_both_kinds_of_query_from_a_simulated_run(small_town):
-    from service.demo import raw_scan_queries, submap_queries
+def test_demo_queries_are_raw_scans_spread_along_a_simulated_run(small_town):
+    from datasets.layout import read_scan_poses
+    from service.demo import raw_scan_queries
 
-    run = sorted(p.name for p in small_town.iterdir() if (p / "pointcloud_20m").is_dir())[-1]
+    run = sorted(p.name for p in small_town.iterdir() if (p / "scan_poses.csv").is_file())[-1]
     raw = raw_scan_queries(small_town, run, 3)
-    subs = submap_queries(small_town, run, 3)
     assert len(raw) == 3 and all(q.fmt == "kitti" and not q.preprocessed and q.path.is_file() for q in raw)
-    assert len(subs) == 3 and all(q.fmt == "oxford" and q.preprocessed and q.path.is_file() for q in subs)
-    assert len({q.label for q in subs}) == 3  # spread over the run, not one submap thrice
+    assert len({q.label for q in raw}) == 3  # spread over the run, not one scan thrice
+    truth = {str(p.timestamp): p for p in read_scan_poses(small_town / run)}
+    for q in raw:  # the ground truth travels with the query
+        assert (q.east, q.north) == pytest.approx((truth[q.label].x, truth[q.label].y))
+        turn = q.yaw - truth[q.label].yaw
+        assert np.cos(turn) == pytest.approx(1.0)  # the same heading (+-pi are one)
