@@ -5,11 +5,19 @@ A dataset folder holds one folder per run::
     <dataset>/<run>/pointcloud_20m/<timestamp>.bin      4096 x 3 float64, benchmark form
     <dataset>/<run>/pointcloud_locations_20m.csv        timestamp,northing,easting[,heading]
     <dataset>/<run>/velodyne/<timestamp>.bin            raw scans, KITTI float32 x,y,z,r (optional)
-    <dataset>/<run>/scan_poses.csv                      timestamp,x,y,z,yaw of those scans
+    <dataset>/<run>/scan_poses.csv                      timestamp,x,y,z,yaw[,roll,pitch] of those scans
+    <dataset>/<run>/velodyne_<sensor>/, scan_poses_<sensor>.csv   scans of further sensors (optional)
     <dataset>/dataset.json                              what made it (optional; the benchmark lacks it)
 
 The heading column is ours (radians, counter-clockwise from east); the benchmark's files lack
-it and readers do not need it. Other folder and file names (the benchmark's training and
+it and readers do not need it. In ``scan_poses.csv``, x, y, z is the sensor's position
+(x = easting, y = northing, metres) and yaw, roll, pitch its attitude in radians: the
+sensor-to-world rotation is ``Rz(yaw) Ry(pitch) Rx(roll)`` (ROS REP-103 order; sensor x
+forward, y left, z up). ``roll`` and ``pitch`` (a vehicle on a slope, a handheld sensor) are
+optional: files without them, written before they existed, read as level (0, 0). A run may
+carry scans of several sensors: the first in ``velodyne/`` with ``scan_poses.csv``, each
+further one in ``velodyne_<sensor>/`` with ``scan_poses_<sensor>.csv`` (a ``:`` in the
+sensor's name written as ``_``; see :func:`sensor_files`); ``dataset.json`` names them. Other folder and file names (the benchmark's training and
 in-house layouts) are read by naming them. Writers build in a temporary folder and rename.
 """
 
@@ -56,6 +64,24 @@ class ScanPose:
     y: float  # northing
     z: float
     yaw: float
+    roll: float = 0.0  # radians; 0 in files without the column
+    pitch: float = 0.0
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Sensor-to-world rotation ``Rz(yaw) Ry(pitch) Rx(roll)``, 3 x 3."""
+        cy, sy, cp, sp = np.cos(self.yaw), np.sin(self.yaw), np.cos(self.pitch), np.sin(self.pitch)
+        cr, sr = np.cos(self.roll), np.sin(self.roll)
+        return (np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1.0]]) @ np.array([[cp, 0, sp], [0, 1.0, 0], [-sp, 0, cp]])
+                @ np.array([[1.0, 0, 0], [0, cr, -sr], [0, sr, cr]]))
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """Sensor-to-world pose, 4 x 4."""
+        out = np.eye(4)
+        out[:3, :3] = self.rotation
+        out[:3, 3] = (self.x, self.y, self.z)
+        return out
 
 
 def read_run(run_dir: str | Path, cloud_dir: str = SUBMAP_DIR, locations: str = LOCATIONS_CSV,
@@ -131,28 +157,42 @@ def load_submap(submap: Submap | str | Path) -> np.ndarray:
     return np.frombuffer(data, dtype="<f8").reshape(SUBMAP_POINTS, 3).copy()
 
 
-def read_scan_poses(run_dir: str | Path) -> list[ScanPose]:
+def sensor_files(sensor: str | None = None) -> tuple[str, str]:
+    """The scan folder and pose file of a run's scans from ``sensor`` (None: the first sensor's)."""
+    if not sensor:
+        return SCAN_DIR, SCAN_POSES_CSV
+    tag = sensor.replace(":", "_")
+    return f"{SCAN_DIR}_{tag}", f"scan_poses_{tag}.csv"
+
+
+def read_scan_poses(run_dir: str | Path, sensor: str | None = None) -> list[ScanPose]:
     """The raw scans of a run with their poses, sorted by timestamp.
+
+    Args:
+        run_dir: the run's folder.
+        sensor: a further sensor's scans (``velodyne_<sensor>/``); None: ``velodyne/``.
 
     Raises:
         DatasetError: a malformed row, a listed scan that is missing, or a pose file shorter
             than the scans in ``velodyne/``.
     """
     run_dir = Path(run_dir)
-    csv_path = run_dir / SCAN_POSES_CSV
+    scan_dir, poses_csv = sensor_files(sensor)
+    csv_path = run_dir / poses_csv
     poses = []
     for line, row in read_rows(csv_path, ("timestamp", "x", "y", "z", "yaw")):
         ts = number(csv_path, line, row, "timestamp", int)
-        path = run_dir / SCAN_DIR / f"{ts}.bin"
+        path = run_dir / scan_dir / f"{ts}.bin"
         if not path.is_file():
             raise DatasetError(f"{csv_path}:{line}: scan file {path} is missing")
+        attitude = [number(csv_path, line, row, k) if k in row else 0.0 for k in ("roll", "pitch")]
         poses.append(ScanPose(run_dir.name, ts, path, *(number(csv_path, line, row, k)
-                                                        for k in ("x", "y", "z", "yaw"))))
-    scans = sorted((run_dir / SCAN_DIR).glob("*.bin"))
+                                                        for k in ("x", "y", "z", "yaw")), *attitude))
+    scans = sorted((run_dir / scan_dir).glob("*.bin"))
     if len(poses) < len(scans):
         listed = {p.path.name for p in poses}
         first = next(s for s in scans if s.name not in listed)
-        raise DatasetError(f"{csv_path}: {len(poses)} poses for {len(scans)} scans in {run_dir / SCAN_DIR}; "
+        raise DatasetError(f"{csv_path}: {len(poses)} poses for {len(scans)} scans in {run_dir / scan_dir}; "
                            f"expected one row per scan (no pose for {first.name})")
     return sorted(poses, key=lambda p: p.timestamp)
 
@@ -165,12 +205,23 @@ def write_locations(path: Path, rows: list[tuple[int, float, float, float | None
             handle.write(f"{ts},{n:.6f},{e:.6f},{'' if h is None else f'{h:.6f}'}\n")
 
 
-def write_scan_poses(path: Path, rows: list[tuple[int, float, float, float, float]]) -> None:
-    """Write a scan-poses CSV: timestamp, x, y, z, yaw."""
+def write_scan_poses(path: Path, rows: list[tuple]) -> None:
+    """Write a scan-poses CSV: timestamp, x, y, z, yaw, and roll, pitch where rows carry them.
+
+    Rows are ``(ts, x, y, z, yaw)`` or ``(ts, x, y, z, yaw, roll, pitch)``; the columns roll and
+    pitch are written when any row has them (a level pose file keeps the old five columns).
+    """
+    tilted = any(len(r) == 7 for r in rows)
     with path.open("w", newline="") as handle:
-        handle.write("timestamp,x,y,z,yaw\n")
-        for ts, x, y, z, yaw in rows:
-            handle.write(f"{ts},{x:.6f},{y:.6f},{z:.6f},{yaw:.6f}\n")
+        handle.write("timestamp,x,y,z,yaw,roll,pitch\n" if tilted else "timestamp,x,y,z,yaw\n")
+        for ts, x, y, z, yaw, *rest in rows:
+            if len(rest) not in (0, 2):
+                raise ValueError(f"a scan pose row has 5 or 7 values, found {5 + len(rest)}")
+            line = f"{ts},{x:.6f},{y:.6f},{z:.6f},{yaw:.6f}"
+            if tilted:
+                roll, pitch = rest or (0.0, 0.0)
+                line += f",{roll:.6f},{pitch:.6f}"
+            handle.write(line + "\n")
 
 
 def write_json(path: Path, obj) -> None:

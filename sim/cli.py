@@ -26,8 +26,8 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser(
         "synth", help="simulate LiDAR runs through a seeded town",
-        description="Simulate runs of a car with a Velodyne HDL-64E-like LiDAR through a seeded "
-                    "procedural town and write benchmark submaps (4096 x 3 float64, ground removed, "
+        description="Simulate runs of a car with a Velodyne HDL-64E-like LiDAR (or other sensor "
+                    "profiles, on a vehicle or handheld) through a seeded procedural town and write benchmark submaps (4096 x 3 float64, ground removed, "
                     "zero mean, inside [-1, 1], heading-aligned), their locations and headings, "
                     "a few raw KITTI scans per run with scan_poses.csv, and dataset.json with the "
                     "test regions. Same seed, same bytes.")
@@ -37,6 +37,21 @@ def _parser() -> argparse.ArgumentParser:
                         "town: 1 km^2, 5 runs, >2000 submaps, minutes (default: small)")
     s.add_argument("--runs", type=int, default=None, help="number of runs (default: the size's)")
     s.add_argument("--seed", type=int, default=0, help="seed of the town, routes and noise (default 0)")
+    s.add_argument("--kind", default="classic",
+                   choices=("classic", "downtown", "suburb", "campus", "industrial"),
+                   help="what fills the blocks: classic (the default, the town the shipped weights know), or "
+                        "downtown, suburb, campus, industrial (facade detail, vegetation clusters, walls, "
+                        "plazas, parking, hills)")
+    s.add_argument("--sensor", default=None, metavar="NAME[,NAME...]",
+                   help="raw-scan sensors: hdl64e (default), vlp16, hdl32e, os1-128, os0-64, livox; "
+                        "NAME:handheld for a sensor carried at walking height at any orientation. The "
+                        "first goes in <run>/velodyne with scan_poses.csv, others in velodyne_NAME/")
+    s.add_argument("--scan-spacing", type=float, default=None, metavar="M",
+                   help="a raw scan every M metres along every run (e.g. 1.5; default: a few per run). "
+                        "Disk: about 1.6 MB a 64-beam scan")
+    s.add_argument("--attitude", choices=("level", "terrain"), default=None,
+                   help="vehicle attitude: level (yaw only) or terrain (pitch and roll with the ground); "
+                        "default terrain, except level for the classic town's default few scans")
     s.add_argument("--plot", default=None, metavar="PNG", help="also write a map of the town and runs")
     s.add_argument("--force", action="store_true", help="replace an existing --out folder")
 
@@ -82,8 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "synth":
             from sim.synth import synthesize
 
+            sensors = None
+            if args.sensor is not None:
+                sensors = tuple(n for n in args.sensor.split(",") if n.strip())
             s = synthesize(args.out, size=args.size, runs=args.runs, seed=args.seed, plot=args.plot,
-                           overwrite=args.force, progress=True)
+                           overwrite=args.force, progress=True, kind=args.kind, sensors=sensors,
+                           scan_spacing=args.scan_spacing, attitude=args.attitude)
             print(f"rpr-data synth: wrote {s['dataset']} in {s['seconds']} s")
             rows = [(f"{run}", f"{v['submaps']} submaps, {v['raw_scans']} raw scans, {v['length_m']} m")
                     for run, v in s["per_run"].items()]

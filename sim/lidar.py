@@ -1,19 +1,23 @@
-"""A Velodyne HDL-64E-like LiDAR that casts rays against a triangle mesh.
+"""A LiDAR that casts rays against a triangle mesh, for any profile of :mod:`sim.sensors`.
 
 Ray casting goes through Embree (``trimesh.ray.ray_pyembree`` on the ``embreex`` bindings):
-about 40 ms for a 65k-ray scan of a town, where a numpy ray-triangle test would take
-minutes. The model: 64 beams evenly spread from +2 to -24.8 degrees, a full turn of
-azimuth starting at a random angle, a range limit, Gaussian range noise and random drop-outs.
+about 25 ms for a 65k-ray scan of the small town, where a numpy ray-triangle test would take
+minutes. A scan: the profile's ray pattern, turned by the sensor's attitude (a yaw, or any
+rotation for a tilted vehicle or a handheld sensor), a range limit and blind zone, Gaussian
+range noise and random drop-outs. :class:`LidarConfig` is the HDL-64E-like model the submap
+recipe has used from the start; a :class:`~sim.sensors.SensorProfile` is any other sensor.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
+from sim.sensors import SensorProfile
 from sim.town import ALBEDO
 
 
@@ -31,6 +35,13 @@ class LidarConfig:
     dropout: float = 0.05  # fraction of returns lost at random
     height: float = 1.73  # sensor above the ground (as in KITTI)
 
+    def profile(self) -> SensorProfile:
+        """The same sensor as a profile (what :class:`Lidar` casts with)."""
+        return SensorProfile("hdl64e", elevations=tuple(float(e) for e in np.linspace(
+            self.elevation_top, self.elevation_bottom, self.beams)), azimuth_steps=self.azimuth_steps,
+            max_range=self.max_range, min_range=self.min_range, range_noise=self.range_noise,
+            dropout=self.dropout, height=self.height)
+
 
 class Lidar:
     """A LiDAR looking at one fixed scene.
@@ -38,37 +49,44 @@ class Lidar:
     Args:
         mesh: the scene.
         labels: a class label per face (see :mod:`sim.town`), for reflectance.
-        config: sensor parameters.
+        config: the sensor: a profile of :mod:`sim.sensors` or a :class:`LidarConfig`
+            (the default, an HDL-64E-like model at 1024 columns).
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, labels: np.ndarray, config: LidarConfig | None = None):
-        self.config = config or LidarConfig()
+    def __init__(self, mesh: trimesh.Trimesh, labels: np.ndarray,
+                 config: LidarConfig | SensorProfile | None = None):
+        config = config or LidarConfig()
+        self.config = config
+        self.profile = config.profile() if isinstance(config, LidarConfig) else config
         self.mesh = mesh
         self.labels = labels
         self._normals = np.asarray(mesh.face_normals)
         self._corner = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[:, 0]]
         self._caster = RayMeshIntersector(mesh)
-        c = self.config
-        elevation = np.deg2rad(np.linspace(c.elevation_top, c.elevation_bottom, c.beams))
-        self._elevation = elevation
+
+    def with_profile(self, profile: SensorProfile) -> Lidar:
+        """The same scene seen by another sensor (sharing the ray-casting structure)."""
+        other = copy.copy(self)
+        other.config = other.profile = profile
+        return other
 
     def scan(self, position: np.ndarray, yaw: float, rng: np.random.Generator,
-             azimuth_steps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """One revolution from the sensor at ``position`` (x, y, z) facing ``yaw``.
+             azimuth_steps: int | None = None, rotation: np.ndarray | None = None,
+             time: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """One scan from the sensor at ``position`` (x, y, z) facing ``yaw``.
 
-        ``azimuth_steps`` overrides the configured resolution (fine raw scans, coarse submap
-        scans) without building the scene's ray-casting structure again.
+        ``azimuth_steps`` overrides a spinning profile's resolution (fine raw scans, coarse
+        submap scans) without building the scene's ray-casting structure again. ``rotation``
+        (3 x 3, sensor to world) replaces ``yaw`` with any attitude; ``time`` (seconds) is
+        where a rosette pattern starts.
 
         Returns:
             points in the sensor frame (x forward, y left, z up), (N, 3) float64, and a
             reflectance in [0, 1] per point.
         """
-        c = self.config
-        steps = azimuth_steps or c.azimuth_steps
-        az = np.linspace(0, 2 * np.pi, steps, endpoint=False) + rng.uniform(0, 2 * np.pi / steps)
-        el, az = np.meshgrid(self._elevation, az, indexing="ij")
-        local = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
-        world = _turn(local, yaw)
+        c = self.profile
+        local = c.directions(rng, time, azimuth_steps)
+        world = _turn(local, yaw) if rotation is None else _rotate(local, np.asarray(rotation, dtype=float))
         origin = np.asarray(position, dtype=float)
         # first hits only: trimesh's fast path, rays come back in order; the range is the
         # ray-plane distance of the hit triangle (all rays share one origin)
@@ -83,6 +101,17 @@ class Lidar:
         points = local[ray] * dist[:, None]
         refl = ALBEDO[self.labels[tri]] * (0.4 + 0.6 * np.abs(facing)) + rng.normal(0, 0.02, len(tri))
         return points, np.clip(refl, 0.0, 1.0)
+
+
+def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """``points @ rotation.T``, element-wise like :func:`_turn` (faster than BLAS on (N, 3))."""
+    r = rotation
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    out = np.empty_like(points)
+    out[:, 0] = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z
+    out[:, 1] = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z
+    out[:, 2] = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z
+    return out
 
 
 def _turn(points: np.ndarray, yaw: float) -> np.ndarray:

@@ -5,7 +5,17 @@ its own parked cars and clutter. A scan is cast every ``scan_spacing`` metres; a
 gathers the scans within ``window / 2`` of its centre, expressed in the frame of the car at
 the centre (so its heading is the run's heading there), and goes through
 :func:`model.preprocess.prepare` (crop, ground removal, voxel grid, 4096 points, zero mean,
-unit ball). A few raw scans per run are written as KITTI ``.bin`` for the query path.
+unit ball). Raw scans are written as KITTI ``.bin`` in ``<run>/velodyne`` with
+``scan_poses.csv``: by default a few per run (HDL-64E, level), or with ``scan_spacing`` one
+every so many metres along the whole run, for one or more sensor profiles
+(:mod:`sim.sensors`; the first in ``velodyne/``, others in ``velodyne_<sensor>/``).
+
+Attitude (:func:`scan_pose`): ``level`` (yaw only, the submap recipe and the default
+small town) or ``terrain``: a vehicle pitches and rolls with the ground under its wheels
+(plus a little suspension noise); a ``:handheld`` sensor is carried at walking height and
+turned smoothly through every orientation. ``terrain`` is the default wherever it changes
+nothing already recorded: in towns of another kind and for dense scans. Handheld scans are
+timed at walking pace along the run's route.
 
 Same seed, same bytes: every random draw comes from a generator seeded by (seed, run, item).
 """
@@ -25,9 +35,8 @@ from datasets.files import atomic_dir
 from datasets.layout import (
     DATASET_JSON,
     LOCATIONS_CSV,
-    SCAN_DIR,
-    SCAN_POSES_CSV,
     SUBMAP_DIR,
+    sensor_files,
     write_json,
     write_locations,
     write_scan_poses,
@@ -35,8 +44,10 @@ from datasets.layout import (
 from model.errors import ConfigError
 from model.io import write_kitti, write_oxford
 from model.preprocess import PrepareConfig, prepare
+from model.sensors import parse_sensor
 from sim.lidar import Lidar, LidarConfig, to_frame, to_world
-from sim.town import Town, TownConfig
+from sim.sensors import PROFILES, SensorProfile, matrix_rpy, rpy_matrix
+from sim.town import Town, TownConfig, kind_config
 from sim.trajectory import Trajectory, drive, plan_route, truncate
 
 log = logging.getLogger(__name__)
@@ -59,8 +70,17 @@ class SynthConfig:
     window: float = 20.0  # metres of trajectory gathered into a submap
     crop_radius: float = 40.0  # metres around the submap centre (the query path's default too)
     raw_every: int = 8  # a raw scan after every n-th submap
-    raw_azimuth_steps: int = 2048  # raw scans at about the real HDL-64E's resolution
+    raw_azimuth_steps: int = 2048  # raw HDL-64E scans at about the real resolution (other profiles: their own)
     lidar: LidarConfig = LidarConfig(azimuth_steps=512)  # submap scans: voxels still outnumber 4096 x 2
+    sensors: tuple[str, ...] = ("hdl64e",)  # raw scans: profiles of sim.sensors, "name[:handheld]"
+    scan_spacing: float | None = None  # metres between raw scans along a run; None: a few per run
+    attitude: str = "level"  # "level" (yaw only) or "terrain" (pitch and roll with the ground)
+
+
+ATTITUDES = ("level", "terrain")
+HANDHELD_HEIGHT = 1.5  # metres: a sensor carried at chest height
+WALKING_SPEED = 1.4  # metres a second: a handheld run's clock
+WHEELBASE, TRACK = 2.7, 1.6  # metres: where the wheels meet the ground
 
 
 SIZES = {
@@ -74,8 +94,11 @@ SIZES = {
 }
 
 
-def size_config(size: str, runs: int | None = None) -> SynthConfig:
-    """The config of a named size, optionally with another number of runs."""
+def size_config(size: str, runs: int | None = None, kind: str = "classic", sensors: tuple[str, ...] | None = None,
+                scan_spacing: float | None = None, attitude: str | None = None) -> SynthConfig:
+    """The config of a named size, optionally with another number of runs, kind of town,
+    raw-scan sensors and spacing, and attitude (None: ``terrain`` unless the town is classic
+    and the scans are the default few)."""
     if size not in SIZES:
         raise ConfigError(f"unknown dataset size {size!r}; expected one of {', '.join(SIZES)}")
     config = SIZES[size]
@@ -83,7 +106,25 @@ def size_config(size: str, runs: int | None = None) -> SynthConfig:
         if runs < 1:
             raise ConfigError(f"runs must be at least 1, found {runs}")
         config = replace(config, runs=runs)
-    return config
+    if kind != config.town.kind:
+        config = replace(config, town=kind_config(config.town, kind))
+    if sensors is not None:
+        if not sensors:
+            raise ConfigError("sensors: expected at least one sensor name")
+        parsed = [parse_sensor(n) for n in sensors]  # "VLP16:vehicle" -> "vlp16"
+        names = tuple(name if mount == "vehicle" else f"{name}:{mount}" for name, mount in parsed)
+        if len(set(names)) != len(names):
+            raise ConfigError(f"sensors: each sensor once, found {', '.join(names)}")
+        config = replace(config, sensors=names)
+    if scan_spacing is not None:
+        if not 0.1 <= scan_spacing <= 1000:
+            raise ConfigError(f"scan spacing must be between 0.1 and 1000 m, found {scan_spacing}")
+        config = replace(config, scan_spacing=float(scan_spacing))
+    if attitude is None:
+        attitude = "level" if config.town.kind == "classic" and config.scan_spacing is None else "terrain"
+    if attitude not in ATTITUDES:
+        raise ConfigError(f"attitude must be one of {', '.join(ATTITUDES)}, found {attitude!r}")
+    return replace(config, attitude=attitude)
 
 
 def held_out_regions(town: Town, config: SynthConfig) -> list[dict]:
@@ -99,7 +140,9 @@ def _run_name(r: int) -> str:
     return f"run{r:02d}"
 
 
-def _trajectory(town: Town, config: SynthConfig, seed: int, r: int) -> Trajectory:
+def _trajectory(town: Town, config: SynthConfig, seed: int, r: int, spacing: float | None = None) -> Trajectory:
+    """Run ``r``'s drive with poses every ``spacing`` m (default: the submap scans' spacing);
+    the same route, lanes and speeds whatever the spacing."""
     rng = np.random.default_rng([seed, 200 + r])
     length = config.window + config.submap_spacing * config.min_submaps
     route, first_anchor, through_anchors = plan_route(town, list(config.anchors), length, rng)
@@ -107,16 +150,110 @@ def _trajectory(town: Town, config: SynthConfig, seed: int, r: int) -> Trajector
         total = sum(float(np.linalg.norm(town.node_xy(*b) - town.node_xy(*a)))
                     for a, b in zip(route[:-1], route[1:], strict=True))
         route, through_anchors = route[::-1], total - first_anchor
-    spacing = config.submap_spacing / config.scans_per_spacing
+    spacing = spacing or config.submap_spacing / config.scans_per_spacing
     traj = drive(town, route, spacing, rng, T0_US + r * DAY_US + int(rng.integers(0, 3_600_000_000)),
                  speed=float(rng.uniform(7.0, 11.0)))
     # stop once long enough, but not before the last anchor's test region is crossed
     return truncate(traj, max(length, through_anchors + config.test_half_width + config.window))
 
 
-def _sensor(town: Town, traj: Trajectory, i: int, height: float) -> np.ndarray:
-    x, y = traj.xy[i]
-    return np.array([x, y, town.ground_height(x, y) + height])
+def vehicle_attitude(town: Town, x: float, y: float, yaw: float) -> tuple[float, float]:
+    """(roll, pitch) of a car at x, y heading ``yaw``, from the ground under its wheels.
+
+    REP-103 signs: pitch is positive nose down, roll positive left side up.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    h = town.ground_height
+    rise = h(x + c * WHEELBASE / 2, y + s * WHEELBASE / 2) - h(x - c * WHEELBASE / 2, y - s * WHEELBASE / 2)
+    left = h(x - s * TRACK / 2, y + c * TRACK / 2) - h(x + s * TRACK / 2, y - c * TRACK / 2)
+    return float(np.arctan2(left, TRACK)), float(-np.arctan2(rise, WHEELBASE))
+
+
+def _rodrigues(v: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = v / angle
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+class _Carry:
+    """How a handheld sensor turns along a walk: tipped from upright to upside down and back
+    (tilt ``pi/2 (1 - cos)`` over 40-80 m) about a horizontal axis that turns slowly, and spun
+    about the walking direction, so every orientation comes up within a few hundred metres
+    while successive scans 1-2 m apart differ by a few degrees to about twenty."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.wavelength = rng.uniform([40.0, 50.0, 30.0], [80.0, 120.0, 90.0])  # tilt, axis, spin
+        self.sign = rng.choice([-1.0, 1.0], 2)
+        self.phase = rng.uniform(0, 2 * np.pi, 3)
+
+    def rotation(self, s: float, yaw: float) -> np.ndarray:
+        u = 2 * np.pi * s / self.wavelength + self.phase
+        tilt = np.pi / 2 * (1 - np.cos(u[0]))
+        axis = np.array([np.cos(u[1] * self.sign[0]), np.sin(u[1] * self.sign[0]), 0.0])
+        return rpy_matrix(0.0, 0.0, yaw + self.sign[1] * u[2]) @ _rodrigues(tilt * axis)
+
+
+def scan_pose(town: Town, x: float, y: float, yaw: float, s: float, height: float, mount: str, attitude: str,
+              rng: np.random.Generator | None = None, carry: _Carry | None = None
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Where a sensor is and how it is turned: (position, sensor-to-world rotation or None for yaw only).
+
+    ``mount`` "vehicle": at ``height`` over the ground, level (``attitude="level"``) or tilted
+    with the ground plus suspension noise from ``rng``; "handheld": at walking height with a
+    small step bob, turned by ``carry`` at arc length ``s``.
+    """
+    g = float(town.ground_height(x, y))
+    if mount == "handheld":
+        assert carry is not None, "a handheld sensor needs a carry"
+        z = g + HANDHELD_HEIGHT + 0.04 * np.sin(2 * np.pi * s / 1.4)
+        return np.array([x, y, z]), carry.rotation(s, yaw)
+    if attitude == "level":
+        return np.array([x, y, g + height]), None
+    roll, pitch = vehicle_attitude(town, x, y, yaw)
+    if rng is not None:
+        roll, pitch = roll + rng.normal(0, np.deg2rad(0.15)), pitch + rng.normal(0, np.deg2rad(0.15))
+    rot = rpy_matrix(roll, pitch, yaw)
+    return np.array([x, y, g]) + rot[:, 2] * height, rot
+
+
+def _write_raw_scans(town: Town, lidar: Lidar, config: SynthConfig, seed: int, r: int, traj: Trajectory,
+                     indices: list[int], run_dir: Path, bar, dense: bool) -> int:
+    """Cast and write the raw scans of every sensor at the given poses of ``traj``; their count."""
+    for k, entry in enumerate(config.sensors):
+        name, mount = parse_sensor(entry)
+        prof: SensorProfile = PROFILES[name]
+        caster = lidar.with_profile(prof)
+        steps = config.raw_azimuth_steps if name == "hdl64e" else None
+        legacy = not dense and (name, mount) == ("hdl64e", "vehicle")
+        # the default few HDL-64E scans keep the seeds they always had (the same bytes as before)
+        salt = [] if legacy else [list(PROFILES).index(name), 0 if mount == "vehicle" else 1]
+        base = 600 if dense else 400
+        carry = _Carry(np.random.default_rng([seed, 700 + r, *salt])) if mount == "handheld" else None
+        scan_dir, poses_csv = sensor_files(None if k == 0 else entry)
+        (run_dir / scan_dir).mkdir(exist_ok=True)
+        rows: list[tuple] = []
+        for i in indices:
+            x, y = (float(v) for v in traj.xy[i])
+            yaw, ts = float(traj.yaw[i]), int(traj.timestamp[i])
+            if mount == "handheld":  # the same route on foot: the run's start, then walking pace
+                ts = int(traj.timestamp[0]) + int(round(float(traj.s[i]) / WALKING_SPEED * 1e6))
+            shake = np.random.default_rng([seed, 500 + r, i, *salt]) if config.attitude == "terrain" else None
+            pos, rot = scan_pose(town, x, y, yaw, float(traj.s[i]), prof.height, mount, config.attitude, shake, carry)
+            pts, refl = caster.scan(pos, yaw, np.random.default_rng([seed, base + r, i, *salt]),
+                                    azimuth_steps=steps, rotation=rot, time=(ts - T0_US) / 1e6)
+            write_kitti(run_dir / scan_dir / f"{ts}.bin", pts, refl)
+            if rot is None:
+                rows.append((ts, float(pos[0]), float(pos[1]), float(pos[2]), yaw))
+            else:
+                roll, pitch, yaw_r = matrix_rpy(rot)
+                rows.append((ts, float(pos[0]), float(pos[1]), float(pos[2]), yaw_r, roll, pitch))
+            if bar is not None and dense:
+                bar.update(1)
+        write_scan_poses(run_dir / poses_csv, rows)
+    return len(indices)
 
 
 def _simulate_run(town: Town, config: SynthConfig, seed: int, r: int, traj: Trajectory,
@@ -129,11 +266,10 @@ def _simulate_run(town: Town, config: SynthConfig, seed: int, r: int, traj: Traj
     n_scans = len(traj.s)
     centres = [c for c in range(0, n_scans, k) if traj.s[c] >= half and traj.s[c] <= traj.length - half]
     (run_dir / SUBMAP_DIR).mkdir(parents=True)
-    (run_dir / SCAN_DIR).mkdir()
     cache: dict[int, np.ndarray] = {}
     order: deque[int] = deque()
     keep_radius = config.crop_radius + half + 1.0
-    rows, raw_rows = [], []
+    rows, raw_at = [], []
     cast = 0
     for n, c in enumerate(centres):
         lo, hi = np.searchsorted(traj.s, [traj.s[c] - half - 1e-6, traj.s[c] + half + 1e-6])
@@ -142,10 +278,12 @@ def _simulate_run(town: Town, config: SynthConfig, seed: int, r: int, traj: Traj
             cache.pop(order.popleft())
         for i in window:
             if i not in cache:
-                pos = _sensor(town, traj, i, config.lidar.height)
-                pts, _ = lidar.scan(pos, float(traj.yaw[i]), np.random.default_rng([seed, 300 + r, i]))
+                x, y = traj.xy[i]
+                pos, rot = scan_pose(town, float(x), float(y), float(traj.yaw[i]), float(traj.s[i]),
+                                     config.lidar.height, "vehicle", config.attitude)
+                pts, _ = lidar.scan(pos, float(traj.yaw[i]), np.random.default_rng([seed, 300 + r, i]), rotation=rot)
                 pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < keep_radius]
-                cache[i] = to_world(pts, pos, float(traj.yaw[i]))
+                cache[i] = to_world(pts, pos, float(traj.yaw[i])) if rot is None else pts @ rot.T + pos
                 order.append(i)
                 cast += 1
                 if bar is not None:
@@ -164,18 +302,17 @@ def _simulate_run(town: Town, config: SynthConfig, seed: int, r: int, traj: Traj
         rows.append((ts, float(y), float(x), float(traj.yaw[c])))
         q = c + k // 2
         if n % config.raw_every == config.raw_every // 2 and q < n_scans:
-            # a raw query scan between two submap centres, at the real sensor's resolution
-            pos = _sensor(town, traj, q, config.lidar.height)
-            pts, refl = lidar.scan(pos, float(traj.yaw[q]), np.random.default_rng([seed, 400 + r, q]),
-                                   azimuth_steps=config.raw_azimuth_steps)
-            ts_q = int(traj.timestamp[q])
-            write_kitti(run_dir / SCAN_DIR / f"{ts_q}.bin", pts, refl)
-            raw_rows.append((ts_q, float(pos[0]), float(pos[1]), float(pos[2]), float(traj.yaw[q])))
+            raw_at.append(q)  # a raw query scan between two submap centres
     if bar is not None:
         bar.update(n_scans - cast)  # scans before the first and after the last window are never cast
     write_locations(run_dir / LOCATIONS_CSV, rows)
-    write_scan_poses(run_dir / SCAN_POSES_CSV, raw_rows)
-    return {"submaps": len(rows), "raw_scans": len(raw_rows), "length_m": round(traj.length, 1)}
+    if config.scan_spacing is None:
+        raw = _write_raw_scans(town, lidar, config, seed, r, traj, raw_at, run_dir, bar, dense=False)
+    else:
+        dense = _trajectory(town, config, seed, r, spacing=config.scan_spacing)
+        raw = _write_raw_scans(town, lidar, config, seed, r, dense, list(range(len(dense.s))), run_dir, bar,
+                               dense=True)
+    return {"submaps": len(rows), "raw_scans": raw, "length_m": round(traj.length, 1)}
 
 
 def revisit_stats(locations: dict[str, np.ndarray], radius: float = 25.0) -> dict:
@@ -205,7 +342,9 @@ def revisit_stats(locations: dict[str, np.ndarray], radius: float = 25.0) -> dic
 
 
 def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None, seed: int = 0,
-               plot: str | Path | None = None, overwrite: bool = False, progress: bool = False) -> dict:
+               plot: str | Path | None = None, overwrite: bool = False, progress: bool = False,
+               kind: str = "classic", sensors: tuple[str, ...] | None = None, scan_spacing: float | None = None,
+               attitude: str | None = None) -> dict:
     """Simulate a dataset and write it to ``out_dir`` (atomically: built aside, then renamed).
 
     Args:
@@ -216,11 +355,15 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
         plot: where to write a PNG map of the town, its runs and a few submaps, if given.
         overwrite: replace an existing ``out_dir``.
         progress: show a tqdm progress bar over the scans.
+        kind: the kind of town (:mod:`sim.kinds`); ``classic`` is the one the shipped weights know.
+        sensors: raw-scan sensors, ``"name"`` or ``"name:handheld"`` (default ``("hdl64e",)``).
+        scan_spacing: metres between raw scans along every run (default: a few per run).
+        attitude: ``"level"`` or ``"terrain"`` (default: see :func:`size_config`).
 
     Returns:
         A summary: runs, submaps per run, raw scans, revisit statistics, test regions, seconds.
     """
-    config = size_config(size, runs)
+    config = size_config(size, runs, kind, sensors, scan_spacing, attitude)
     start = time.perf_counter()
     town = Town(config.town, seed)
     trajs = [_trajectory(town, config, seed, r) for r in range(config.runs)]
@@ -233,7 +376,9 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
             if progress:
                 from tqdm import tqdm
 
-                bar = tqdm(total=sum(len(t.s) for t in trajs), unit="scan", desc=f"rpr-data synth {size}")
+                raw = 0 if config.scan_spacing is None else int(sum(t.length for t in trajs) / config.scan_spacing)
+                bar = tqdm(total=sum(len(t.s) for t in trajs) + raw * len(config.sensors), unit="scan",
+                           desc=f"rpr-data synth {size}")
             for r, traj in enumerate(trajs):
                 per_run[_run_name(r)] = _simulate_run(town, config, seed, r, traj, tmp / _run_name(r), bar)
                 log.info("run %s: %s", _run_name(r), per_run[_run_name(r)])
@@ -241,6 +386,11 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
                 "source": "synth",
                 "size": size,
                 "seed": seed,
+                "kind": config.town.kind,
+                # the raw scans' sensor (what readers label them with) and any further ones
+                "sensor": config.sensors[0],
+                "extra_sensors": {name: dict(zip(("scan_dir", "poses"), sensor_files(name), strict=True))
+                                  for name in config.sensors[1:]},
                 "frame": "east-north-up: x = easting, y = northing; heading/yaw counter-clockwise from east, radians",
                 "runs": sorted(per_run),
                 "config": asdict(config),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -101,3 +103,56 @@ def test_atomic_dir_keeps_the_old_folder_on_failure(tmp_path):
     with atomic_dir(target, overwrite=True) as tmp:
         (tmp / "b.txt").write_text("third")
     assert sorted(p.name for p in target.iterdir()) == ["b.txt"]
+
+
+def test_scan_poses_with_attitude_round_trip_and_old_files_read_level(tmp_path):
+    run = tmp_path / "r"
+    (run / "velodyne").mkdir(parents=True)
+    for ts in (1, 2):
+        write_kitti(run / "velodyne" / f"{ts}.bin", np.zeros((10, 3)))
+    write_scan_poses(run / "scan_poses.csv", [(1, 0.5, 1.5, 2.0, 0.3, 0.02, -0.05), (2, 1, 0, 0, 0)])
+    text = (run / "scan_poses.csv").read_text().splitlines()
+    assert text[0] == "timestamp,x,y,z,yaw,roll,pitch" and text[2].endswith(",0.000000,0.000000")
+    a, b = read_scan_poses(run)
+    assert (a.x, a.y, a.z, a.yaw, a.roll, a.pitch) == (0.5, 1.5, 2.0, 0.3, 0.02, -0.05)
+    assert (b.roll, b.pitch) == (0.0, 0.0)
+    # a file written before attitudes existed: five columns, read as level
+    (run / "scan_poses.csv").write_text("timestamp,x,y,z,yaw\n1,0,0,0,0.5\n2,1,0,0,0\n")
+    old = read_scan_poses(run)
+    assert [(p.roll, p.pitch) for p in old] == [(0.0, 0.0), (0.0, 0.0)]
+    c, s = np.cos(0.5), np.sin(0.5)
+    assert np.allclose(old[0].rotation, [[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    # level rows alone keep the five-column header
+    write_scan_poses(run / "scan_poses.csv", [(1, 0, 0, 0, 0), (2, 1, 0, 0, 0)])
+    assert (run / "scan_poses.csv").read_text().startswith("timestamp,x,y,z,yaw\n")
+    with pytest.raises(ValueError, match="5 or 7 values"):
+        write_scan_poses(run / "scan_poses.csv", [(1, 0, 0, 0, 0, 0)])
+
+
+def test_scan_pose_rotation_is_yaw_pitch_roll():
+    from datasets.layout import ScanPose
+
+    nose_down = ScanPose("r", 1, Path("x"), 0, 0, 0, yaw=0.0, roll=0.0, pitch=np.pi / 2)
+    assert np.allclose(nose_down.rotation @ [1, 0, 0], [0, 0, -1])  # REP-103: positive pitch, nose down
+    left_up = ScanPose("r", 1, Path("x"), 0, 0, 0, yaw=np.pi / 2, roll=np.pi / 2, pitch=0.0)
+    assert np.allclose(left_up.rotation @ [0, 1, 0], [0, 0, 1])  # positive roll lifts the left side
+    assert np.allclose(left_up.rotation @ [1, 0, 0], [0, 1, 0])  # yaw turns forward to north
+    pose = ScanPose("r", 1, Path("x"), 1, 2, 3, yaw=0.4, roll=-0.2, pitch=0.1)
+    r = pose.rotation
+    assert np.allclose(r @ r.T, np.eye(3)) and np.allclose(pose.matrix[:3, 3], [1, 2, 3])
+    assert np.allclose(pose.matrix[:3, :3], r)
+
+
+def test_scans_of_a_further_sensor(tmp_path):
+    from datasets.layout import sensor_files
+
+    assert sensor_files(None) == ("velodyne", "scan_poses.csv")
+    assert sensor_files("vlp16:handheld") == ("velodyne_vlp16_handheld", "scan_poses_vlp16_handheld.csv")
+    run = tmp_path / "r"
+    (run / "velodyne_livox").mkdir(parents=True)
+    write_kitti(run / "velodyne_livox" / "5.bin", np.zeros((10, 3)))
+    write_scan_poses(run / "scan_poses_livox.csv", [(5, 1, 2, 3, 0.1, 0.0, 0.2)])
+    (p,) = read_scan_poses(run, "livox")
+    assert p.path == run / "velodyne_livox" / "5.bin" and p.pitch == 0.2
+    with pytest.raises(DatasetError, match="scan_poses_vlp16.csv: no such file"):
+        read_scan_poses(run, "vlp16")

@@ -33,3 +33,19 @@ def test_kitti_command(kitti_root, tmp_path, capsys):
     assert main(["kitti", str(kitti_root / "sequences" / "01"), "--out", str(tmp_path / "k")]) == 0
     assert "submaps" in capsys.readouterr().out
     assert (tmp_path / "k" / "kitti_01" / "pointcloud_locations_20m.csv").is_file()
+
+
+def test_synth_sensor_options(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["synth", "--help"])
+    text = capsys.readouterr().out
+    for option in ("--sensor", "--scan-spacing", "--kind", "--attitude", "os1-128", "livox", "handheld"):
+        assert option in text
+    assert main(["synth", "--out", str(tmp_path / "a"), "--runs", "1", "--sensor", "hdl65"]) == 8
+    assert "unknown sensor 'hdl65'; expected one of hdl64e" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "a"), "--runs", "1", "--scan-spacing", "-1"]) == 8
+    assert "scan spacing must be between" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", "--out", str(tmp_path / "a"), "--kind", "harbour"])
+    assert exc.value.code == 2
+    assert not (tmp_path / "a").exists()

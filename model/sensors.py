@@ -1,0 +1,92 @@
+"""The LiDARs ``prepare`` knows by name, and the preprocessing that suits each.
+
+A name is one of :data:`SENSORS` (``hdl64e``, the default of every command, ``vlp16``,
+``hdl32e``, ``os1-128``, ``os0-64``, ``livox``), optionally followed by a mount:
+``os0-64:handheld``. The simulator (:mod:`sim.sensors`) casts rays with the same names.
+
+What changes between sensors is what ``prepare`` must drop or may keep: the nearest returns
+(the vehicle or the person carrying it), how far the crop reaches (a short-range OS0-64, a
+narrow forward-looking Livox that sees few points nearby) and whether "up" is known (a vehicle:
+``gravity="known"``; a handheld sensor: ``gravity="unknown"``, any orientation).
+``hdl64e`` on a vehicle is exactly ``PrepareConfig()``, what the shipped weights were trained on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+from model.errors import ConfigError
+from model.preprocess import PrepareConfig
+
+DEFAULT_SENSOR = "hdl64e"
+MOUNTS = ("vehicle", "handheld")
+
+
+@dataclass(frozen=True)
+class SensorPrep:
+    """What ``prepare`` should assume about a sensor's scans.
+
+    Attributes:
+        description: the sensor in words.
+        min_range: metres; nearer returns are the platform itself.
+        crop_radius: metres of 3D range kept.
+        handheld_min_range: metres; a person holds the sensor closer than a car carries it.
+    """
+
+    description: str
+    min_range: float
+    crop_radius: float
+    handheld_min_range: float = 0.8
+
+
+SENSORS: dict[str, SensorPrep] = {
+    # the defaults of PrepareConfig: the shipped weights' preprocessing, unchanged
+    "hdl64e": SensorPrep("Velodyne HDL-64E: 64 beams, +2 to -24.8 deg, 360 deg", min_range=0.0, crop_radius=40.0),
+    "vlp16": SensorPrep("Velodyne VLP-16: 16 beams, +-15 deg, 360 deg", min_range=1.0, crop_radius=40.0),
+    "hdl32e": SensorPrep("Velodyne HDL-32E: 32 beams, +10.7 to -30.7 deg, 360 deg", min_range=1.0,
+                         crop_radius=40.0),
+    "os1-128": SensorPrep("Ouster OS1-128: 128 beams, +-22.5 deg, 360 deg", min_range=1.0, crop_radius=40.0),
+    # 50 m of range at best: a 40 m crop would keep a thin rim of far returns only on one side
+    "os0-64": SensorPrep("Ouster OS0-64: 64 beams, +-45 deg, 360 deg, short range", min_range=0.5,
+                         crop_radius=30.0, handheld_min_range=0.5),
+    # 70 deg forward cone: within 40 m it sees a wedge of street; reach further for structure
+    "livox": SensorPrep("Livox-like: non-repetitive rosette, 70 deg cone looking forward", min_range=1.0,
+                        crop_radius=60.0),
+}
+
+
+def parse_sensor(name: str) -> tuple[str, str]:
+    """``"os0-64:handheld"`` -> ``("os0-64", "handheld")``; a bare name is on a vehicle.
+
+    Raises:
+        ConfigError: an unknown sensor or mount, naming the known ones.
+    """
+    sensor, _, mount = name.strip().lower().partition(":")
+    mount = mount or "vehicle"
+    if sensor not in SENSORS:
+        raise ConfigError(f"unknown sensor {sensor!r}; expected one of {', '.join(SENSORS)} "
+                          f"(optionally :{'|'.join(MOUNTS)})")
+    if mount not in MOUNTS:
+        raise ConfigError(f"unknown mount {mount!r} in sensor {name!r}; expected one of {', '.join(MOUNTS)}")
+    return sensor, mount
+
+
+def prepare_config(name: str = DEFAULT_SENSOR, mount: str | None = None, **overrides) -> PrepareConfig:
+    """The :class:`PrepareConfig` for a sensor by name (``"vlp16"``, ``"livox:handheld"``).
+
+    ``mount`` overrides the one in the name; a handheld sensor gets ``gravity="unknown"``.
+    ``overrides`` set any other field (``prepare_config("vlp16", crop_radius=30)``).
+    """
+    sensor, named_mount = parse_sensor(name)
+    mount = mount or named_mount
+    if mount not in MOUNTS:
+        raise ConfigError(f"unknown mount {mount!r}; expected one of {', '.join(MOUNTS)}")
+    spec = SENSORS[sensor]
+    if mount == "vehicle":
+        config = PrepareConfig(min_range=spec.min_range, crop_radius=spec.crop_radius)
+    else:
+        config = PrepareConfig(min_range=spec.handheld_min_range, crop_radius=spec.crop_radius, gravity="unknown")
+    unknown = sorted(set(overrides) - {f.name for f in fields(PrepareConfig)})
+    if unknown:
+        raise ConfigError(f"unknown preprocessing keys {unknown}; expected fields of PrepareConfig")
+    return replace(config, **overrides) if overrides else config
