@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint demo bench clean
+.PHONY: venv test image-test lint demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -16,6 +16,10 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# The container image, built and run with podman (installs podman with apt-get where missing)
+image-test: $(STAMP)
+	$(BIN)/python -m pytest tests/image -m image -rs
 
 lint: $(STAMP)
 	$(BIN)/ruff check model datasets sim training index service tests bench
