@@ -14,6 +14,7 @@ services:
   serve:
     image: rpr:latest
     command: ["serve"]
+    stop_grace_period: 40s                # past RPR_SHUTDOWN_GRACE_S (30): answers in flight finish
     depends_on:
       index: { condition: service_completed_successfully }
     environment:

@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     # One process: the encoder and the index are loaded once; concurrency comes from the
     # encoder workers and from batching.
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
-                            access_log=False, timeout_graceful_shutdown=10)
+                            access_log=False,
+                            timeout_graceful_shutdown=settings.shutdown_grace_s)
     server = uvicorn.Server(config)
     server.run()
     # uvicorn swallows lifespan start-up errors into a flag; make a failed start visible.

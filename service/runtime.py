@@ -81,15 +81,20 @@ def _warm_up(encoder: Any) -> None:
     encoder.encode(cloud[None])
 
 
-def _warm_up_verification() -> None:
-    """Compile registration's loops (numba; seconds on a cold cache) before the first request."""
-    from registration import limit_blas_threads, register
+def _warm_up_kernels(verification: bool) -> None:
+    """Compile the numba loops of preprocessing and, where used, registration (seconds on a cold
+    cache, e.g. a read-only install) before the first request instead of in it."""
+    from model.preprocess import prepare
 
-    limit_blas_threads(1)
     rng = np.random.default_rng(0)
-    cloud = np.concatenate([rng.uniform(-20, 20, (3000, 3)) * [1, 1, 0.1],
-                            rng.uniform(-20, 20, (1000, 3))])
-    register(cloud, cloud + [0.5, 0.0, 0.0])
+    ground = np.c_[rng.uniform(-30, 30, (20000, 2)), rng.normal(-1.7, 0.02, 20000)]
+    scan = np.concatenate([ground, rng.uniform([-30, -30, -1], [30, 30, 8], (20000, 3))])
+    prepare(scan)
+    if verification:
+        from registration import limit_blas_threads, register
+
+        limit_blas_threads(1)
+        register(scan, scan + [0.5, 0.0, 0.0])
 
 
 class _IndexSlot:
@@ -223,8 +228,8 @@ class Runtime:
             # the first forward pass of each worker is slow; pay it before serving
             await asyncio.gather(*(loop.run_in_executor(self.encode_pool, _warm_up, self.encoder)
                                    for _ in range(s.encode_workers)))
-            if self.index is not None and self.index.has_clouds:
-                await loop.run_in_executor(self.pool, _warm_up_verification)
+            await loop.run_in_executor(self.pool, _warm_up_kernels,
+                                       self.index is not None and self.index.has_clouds)
             self.batcher = MicroBatcher(self.encoder.encode, max_batch=s.max_batch,
                                         max_wait_s=s.max_wait_ms / 1e3, max_queue=s.queue_size,
                                         workers=s.encode_workers, executor=self.encode_pool,

@@ -94,6 +94,9 @@ class ServiceSettings(BaseSettings):
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads inside each encoder call")
     verify_threads: int = Field(2, ge=1, le=64, description="threads registering one request's "
                                 "candidates side by side (POST /localize with verify=true)")
+    shutdown_grace_s: int = Field(30, ge=1, le=3600, description="on SIGTERM, how long requests in "
+                                  "flight may take to finish before the server stops (verified "
+                                  "answers take ~0.1-0.5 s each on 2 cores; a full queue needs more)")
     admin_key: SecretStr | None = Field(None, description="enables POST /admin/reload")
     reload_root: Path | None = Field(None, description="the folder /admin/reload may open indexes "
                                      "under; default: the folder holding index_dir")
