@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
+from pathlib import PurePath
 
 import numpy as np
 
@@ -35,6 +37,26 @@ class SubmapRecord:
 
 
 FIELDS = tuple(SubmapRecord.__dataclass_fields__)
+
+
+def map_relative(source: str, run: str, roots: Iterable[str] = ()) -> str:
+    """The name of a submap's scan file relative to its map folder, for clients to see.
+
+    Records keep the absolute path (``add`` recognises files already indexed by it, and
+    verification reads them); answers give this name instead, so they never show the server's
+    file system. ``roots`` are the map folders of the index's manifest (``sources``); without a
+    matching one (an index whose map has moved) the name starts at the run's folder, and
+    failing that it is the file name alone. Works for every index ever written.
+    """
+    path = PurePath(source)
+    inside = [path.relative_to(root) for root in roots if path.is_relative_to(root)]
+    if inside:
+        return min(inside, key=lambda rel: len(rel.parts)).as_posix()
+    parts = path.parts
+    if run in parts[:-1]:
+        at = len(parts) - 1 - parts[::-1].index(run)
+        return PurePath(*parts[at:]).as_posix()
+    return path.name
 
 
 def quaternion_from_yaw(yaw: float) -> tuple[float, float, float, float]:

@@ -97,12 +97,36 @@ def _read_npy(data: bytes, where: str) -> np.ndarray:
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as exc:  # numpy raises ValueError or others for malformed headers
         raise ScanFormatError(f"{where}: not a valid .npy file ({exc})") from None
-    if arr.ndim != 2 or arr.shape[1] < 3 or not np.issubdtype(arr.dtype, np.number):
-        raise ScanFormatError(f"{where}: expected a numeric (N, 3+) array, found {arr.dtype} {arr.shape}")
+    real = np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+    if arr.ndim != 2 or arr.shape[1] < 3 or not real:
+        raise ScanFormatError(f"{where}: expected a numeric (N, 3+) array of real numbers, found {arr.dtype} {arr.shape}")
     return arr[:, :3].astype(np.float64)
 
 
-def _read_pcd(data: bytes, where: str) -> np.ndarray:
+_MAX_FIELD_COUNT = 4096  # values in one PCD field (PCL's widest descriptors hold a few hundred)
+
+
+def _header_int(value: str, what: str, where: str, minimum: int = 0) -> int:
+    """An integer header value, or a ScanFormatError naming the header entry and what was found."""
+    try:
+        n = int(value)
+    except ValueError:
+        raise ScanFormatError(f"{where}: {what} must be an integer, found {value!r}") from None
+    if n < minimum:
+        raise ScanFormatError(f"{where}: {what} must be at least {minimum}, found {n}")
+    return n
+
+
+def _check_xyz(names: list[str], kind: str, where: str) -> None:
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ScanFormatError(f"{where}: {kind} {names} name {dup} more than once; expected unique names")
+    if not {"x", "y", "z"} <= set(names):
+        raise ScanFormatError(f"{where}: {kind} {names} lack x, y, z")
+
+
+def _pcd_header(data: bytes, where: str) -> tuple[dict[str, list[str]], int]:
+    """The PCD header's entries (upper-case keys) and the offset of the body after DATA."""
     header: dict[str, list[str]] = {}
     pos = 0
     while True:
@@ -116,90 +140,141 @@ def _read_pcd(data: bytes, where: str) -> np.ndarray:
         key, *vals = line.split()
         header[key.upper()] = vals
         if key.upper() == "DATA":
-            break
-    try:
-        fields = header["FIELDS"]
-        sizes = [int(s) for s in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
-        n = int(header.get("POINTS", header.get("WIDTH", ["0"]))[0])
-        mode = header["DATA"][0].lower()
-    except (KeyError, ValueError, IndexError) as exc:
-        raise ScanFormatError(f"{where}: malformed PCD header ({exc})") from None
-    if not {"x", "y", "z"} <= set(fields):
-        raise ScanFormatError(f"{where}: PCD fields {fields} lack x, y, z")
+            return header, pos
+
+
+def _read_pcd(data: bytes, where: str) -> np.ndarray:
+    header, pos = _pcd_header(data, where)
+    missing = [k for k in ("FIELDS", "SIZE", "TYPE") if k not in header]
+    if missing:
+        raise ScanFormatError(f"{where}: malformed PCD header: no {', '.join(missing)} line")
+    fields, types = header["FIELDS"], [t.upper() for t in header["TYPE"]]
+    sizes = [_header_int(s, "PCD SIZE", where, 1) for s in header["SIZE"]]
+    counts = [_header_int(c, "PCD COUNT", where, 1) for c in header.get("COUNT", ["1"] * len(fields))]
+    lengths = {"FIELDS": len(fields), "SIZE": len(sizes), "TYPE": len(types), "COUNT": len(counts)}
+    if len(set(lengths.values())) != 1:
+        raise ScanFormatError(f"{where}: malformed PCD header: FIELDS, SIZE, TYPE and COUNT must have "
+                              f"one entry per field, found {lengths}")
+    _check_xyz(fields, "PCD fields", where)
+    if any(c > _MAX_FIELD_COUNT for c in counts):
+        raise ScanFormatError(f"{where}: PCD COUNT {max(counts)} is over {_MAX_FIELD_COUNT} values a field")
+    if any(counts[fields.index(a)] != 1 for a in "xyz"):
+        raise ScanFormatError(f"{where}: PCD fields x, y, z must have COUNT 1, found "
+                              f"{[counts[fields.index(a)] for a in 'xyz']}")
+    if "POINTS" in header or "WIDTH" in header:
+        key = "POINTS" if "POINTS" in header else "WIDTH"
+        n = _header_int((header[key] or [""])[0], f"PCD {key}", where)
+    else:
+        n = 0
+    mode = (header["DATA"] or [""])[0].lower()
     cols = []
     for f, s, t, c in zip(fields, sizes, types, counts, strict=True):
         if (t, s) not in _PCD_TYPES:
-            raise ScanFormatError(f"{where}: PCD field {f} has unsupported type {t}{s}")
-        cols.append((f if c == 1 else f"{f}__", _PCD_TYPES[(t, s)], (c,) if c > 1 else ()))
-    dtype = np.dtype([(name, typ, shape) if shape else (name, typ) for name, typ, shape in cols])
+            raise ScanFormatError(f"{where}: PCD field {f} has unsupported type {t}{s}; expected F4, F8, "
+                                  f"I1-I8 or U1-U8")
+        cols.append((f, _PCD_TYPES[(t, s)], (c,) if c > 1 else ()))
     body = data[pos:]
     if mode == "ascii":
+        if not body.strip():
+            return np.zeros((0, 3))
         try:
-            table = np.loadtxt(io.StringIO(body.decode("ascii")), ndmin=2)
-        except ValueError as exc:
+            table = np.loadtxt(io.StringIO(body.decode("ascii")), ndmin=2, dtype=np.float64)
+        except (ValueError, UnicodeDecodeError) as exc:
             raise ScanFormatError(f"{where}: unreadable PCD ascii body ({exc})") from None
-        names = [f for f, c in zip(fields, counts, strict=True) for _ in range(c)]
         if table.size == 0:
             return np.zeros((0, 3))
-        if table.shape[1] != len(names):
-            raise ScanFormatError(f"{where}: PCD rows have {table.shape[1]} values, header says {len(names)}")
-        return table[:, [names.index(a) for a in "xyz"]]
+        columns = [f for f, c in zip(fields, counts, strict=True) for _ in range(c)]
+        if table.shape[1] != len(columns):
+            raise ScanFormatError(f"{where}: PCD rows have {table.shape[1]} values, header says {len(columns)}")
+        return table[:, [columns.index(a) for a in "xyz"]]
     if mode == "binary":
+        dtype = np.dtype([(name, typ, shape) if shape else (name, typ) for name, typ, shape in cols])
         need = n * dtype.itemsize
         if len(body) < need:
             raise ScanFormatError(f"{where}: PCD says {n} points ({need} bytes), found {len(body)} bytes")
-        rec = np.frombuffer(body[:need], dtype=dtype)
+        rec = np.frombuffer(body, dtype=dtype, count=n)
         return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
     raise ScanFormatError(f"{where}: PCD DATA {mode!r} is not supported (ascii or binary)")
 
 
-def _read_ply(data: bytes, where: str) -> np.ndarray:
+def _ply_header(data: bytes, where: str) -> tuple[str, int, list[tuple[str, str]], int]:
+    """(format, vertex count, vertex properties as (name, numpy type), body offset) of a PLY file."""
+    if not (data.startswith(b"ply\n") or data.startswith(b"ply\r\n")):
+        raise ScanFormatError(f"{where}: not a PLY file (expected the line 'ply' first)")
     end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise ScanFormatError(f"{where}: not a PLY file (no 'ply' magic or 'end_header')")
-    body_start = data.find(b"\n", end) + 1
-    lines = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt, n, props, in_vertex = None, 0, [], False
-    for line in lines:
+    if end < 0:
+        raise ScanFormatError(f"{where}: not a PLY file (no 'end_header' line)")
+    newline = data.find(b"\n", end)
+    body_start = len(data) if newline < 0 else newline + 1
+    fmt, n, props, element = None, None, [], None
+    for line in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
         tok = line.split()
-        if not tok:
+        if not tok or tok[0] in ("comment", "obj_info"):
             continue
         if tok[0] == "format":
+            if len(tok) < 2:
+                raise ScanFormatError(f"{where}: PLY format line names no format")
             fmt = tok[1]
         elif tok[0] == "element":
-            in_vertex = tok[1] == "vertex"
-            if in_vertex:
-                n = int(tok[2])
-        elif tok[0] == "property" and in_vertex:
-            if tok[1] == "list":
+            if len(tok) != 3:
+                raise ScanFormatError(f"{where}: PLY element line {line.strip()!r}; expected 'element NAME COUNT'")
+            count = _header_int(tok[2], f"PLY element {tok[1]} count", where)
+            if tok[1] == "vertex":
+                if n is not None:
+                    raise ScanFormatError(f"{where}: PLY header has two vertex elements")
+                n = count
+            elif n is None and count:  # its rows would come before the vertices
+                raise ScanFormatError(f"{where}: PLY element {tok[1]!r} comes before the vertices; "
+                                      f"expected vertex first")
+            element = tok[1]
+        elif tok[0] == "property":
+            if element is None:
+                raise ScanFormatError(f"{where}: PLY property before any element")
+            if element != "vertex":
+                continue
+            if len(tok) >= 2 and tok[1] == "list":
                 raise ScanFormatError(f"{where}: PLY vertex list properties are not supported")
+            if len(tok) != 3:
+                raise ScanFormatError(f"{where}: PLY property line {line.strip()!r}; expected 'property TYPE NAME'")
             if tok[1] not in _PLY_TYPES:
                 raise ScanFormatError(f"{where}: PLY property type {tok[1]!r} is not supported")
             props.append((tok[2], _PLY_TYPES[tok[1]]))
+    if n is None:
+        raise ScanFormatError(f"{where}: PLY header has no vertex element")
+    if fmt is None:
+        raise ScanFormatError(f"{where}: PLY header has no format line")
+    return fmt, n, props, body_start
+
+
+def _read_ply(data: bytes, where: str) -> np.ndarray:
+    fmt, n, props, body_start = _ply_header(data, where)
     names = [p for p, _ in props]
-    if not {"x", "y", "z"} <= set(names):
-        raise ScanFormatError(f"{where}: PLY vertex properties {names} lack x, y, z")
+    _check_xyz(names, "PLY vertex properties", where)
     body = data[body_start:]
     if fmt == "ascii":
-        rows = body.decode("ascii", errors="replace").split("\n")[:n]
+        if n == 0:
+            return np.zeros((0, 3))
+        rows = body.decode("ascii", errors="replace").splitlines()[:n]
+        values = [r.split()[: len(names)] for r in rows]
+        if len(values) != n or any(len(v) != len(names) for v in values):
+            short = next((i for i, v in enumerate(values) if len(v) != len(names)), len(values))
+            raise ScanFormatError(f"{where}: PLY says {n} vertices of {len(names)} values; vertex {short} "
+                                  f"is missing or short")
         try:
-            table = np.array([[float(v) for v in r.split()[: len(names)]] for r in rows], ndmin=2)
+            table = np.array([[float(v) for v in r] for r in values], dtype=np.float64).reshape(n, len(names))
         except ValueError as exc:
             raise ScanFormatError(f"{where}: unreadable PLY ascii body ({exc})") from None
-        if n and (table.shape[0] != n or table.shape[1] != len(names)):
-            raise ScanFormatError(f"{where}: PLY says {n} vertices of {len(names)} values, found {table.shape}")
-        return table[:, [names.index(a) for a in "xyz"]] if n else np.zeros((0, 3))
+        return table[:, [names.index(a) for a in "xyz"]]
     if fmt in ("binary_little_endian", "binary_big_endian"):
         order = "<" if fmt == "binary_little_endian" else ">"
         dtype = np.dtype([(p, order + t) for p, t in props])
         need = n * dtype.itemsize
         if len(body) < need:
             raise ScanFormatError(f"{where}: PLY says {n} vertices ({need} bytes), found {len(body)} bytes")
-        rec = np.frombuffer(body[:need], dtype=dtype)
+        rec = np.frombuffer(body, dtype=dtype, count=n)
         return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
-    raise ScanFormatError(f"{where}: PLY format {fmt!r} is not supported")
+    raise ScanFormatError(f"{where}: PLY format {fmt!r} is not supported (ascii, binary_little_endian "
+                          f"or binary_big_endian)")
 
 
 _READERS = {"kitti": _read_kitti, "oxford": _read_oxford, "npy": _read_npy, "pcd": _read_pcd, "ply": _read_ply}

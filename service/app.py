@@ -15,11 +15,13 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 
 from service.handlers import add_exception_handlers
+from service.live import LiveMetrics
 from service.metrics import Metrics
 from service.middleware import RequestContext
-from service.routers import admin, health, localize, submaps
+from service.routers import admin, dashboard, health, localize, submaps, ui
 from service.runtime import Runtime
 from service.runtime import load_encoder as _load_encoder  # looked up at start: tests replace it
 from service.settings import ServiceSettings
@@ -52,10 +54,18 @@ def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
     app = FastAPI(title="rpr", version=_version(), lifespan=lifespan,
                   description="Rotation-invariant LiDAR place recognition: post a scan, get where it was taken.")
     app.state.runtime = rt
+    app.state.live_metrics = LiveMetrics(rt.metrics)
     app.add_middleware(RequestContext, metrics=rt.metrics)
+    if settings.cors_origins:  # none by default: a browser on another origin is refused
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
+                           allow_methods=["GET", "POST"], max_age=600,
+                           allow_headers=["content-type", "x-request-id", "if-none-match"],
+                           expose_headers=["etag", "x-request-id"])
     add_exception_handlers(app)
     app.include_router(localize.router)
+    app.include_router(dashboard.router)  # the map listed and paged, entry clouds, live metrics
     app.include_router(submaps.router)
+    app.include_router(ui.router)
     app.include_router(health.router)
     if settings.admin_key is not None:  # without a configured key the admin route does not exist
         app.include_router(admin.router)

@@ -56,6 +56,12 @@ class UnauthorizedError(RprError):
     code = "unauthorized"
 
 
+class ForbiddenError(RprError):
+    """An authenticated request for something the service is configured not to do."""
+
+    code = "forbidden"
+
+
 class NotFoundError(RprError):
     """An id that is not in the index."""
 
@@ -72,6 +78,7 @@ _STATUS: tuple[tuple[type[RprError], int], ...] = (
     (PointCountError, 422),
     (BadRequestError, 422),
     (UnauthorizedError, 401),
+    (ForbiddenError, 403),
     (NotFoundError, 404),
     (IndexMismatchError, 409),
     (IndexCorruptError, 409),

@@ -16,12 +16,24 @@ async def health() -> Health:
     return Health(status="ok")
 
 
+def weights_name(source: str | None, digest: str | None) -> str | None:
+    """How the answers name the weights: seeded weights by their seed, a checkpoint by its digest.
+
+    A checkpoint's path is the server's business; its digest is what a client can compare.
+    """
+    if source is None:
+        return None
+    if source.startswith("seeded-init"):
+        return source
+    return f"sha256:{digest}" if digest else "checkpoint"
+
+
 @router.get("/ready", response_model=Ready, responses={503: {"model": Ready}})
 async def ready(rt: RuntimeDep) -> JSONResponse:
     index = rt.index
+    digest = getattr(rt.encoder, "weights_digest", None)
     body = Ready(ready=rt.ready, encoder=rt.encoder is not None, index=index is not None,
-                 weights_digest=getattr(rt.encoder, "weights_digest", None),
-                 weights_source=rt.weights_source,
+                 weights_digest=digest, weights_source=weights_name(rt.weights_source, digest),
                  index_id=getattr(index, "index_id", None))
     return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
 

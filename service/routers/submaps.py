@@ -5,24 +5,25 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter
+from fastapi import Path as PathParam
 
 from service.errors import NotFoundError
-from service.routers.common import ERRORS, to_submap
+from service.routers.common import ERRORS, MAX_ID, to_submap
 from service.runtime import IndexDep
 from service.schemas import IndexInfo, Submap
 
 router = APIRouter()
 
+# Bounded here, not left to SQLite: an id past 64 bits would overflow its integer binding.
+_ID = PathParam(ge=0, le=MAX_ID, description="a submap id, as in a match's `id`")
+
 
 @router.get("/submaps/{submap_id}", response_model=Submap, responses=ERRORS)
-async def submap(submap_id: int, index: IndexDep) -> Submap:
-    try:
-        record = index.get(submap_id)
-    except (KeyError, LookupError):
-        record = None
+async def submap(index: IndexDep, submap_id: int = _ID) -> Submap:
+    record = index.get(submap_id)
     if record is None:
         raise NotFoundError(f"no submap with id {submap_id} in index {index.index_id}")
-    return to_submap(record)
+    return to_submap(record, index)
 
 
 @router.get("/index", response_model=IndexInfo, responses=ERRORS)
@@ -31,10 +32,12 @@ async def index_info(index: IndexDep) -> IndexInfo:
 
 
 def describe_index(index: Any) -> IndexInfo:
+    """What a client needs to know of the loaded index, and no more (no paths, no build internals)."""
     info = dict(index.info())
-    known = {k: info.pop(k, None) for k in ("count", "kind", "spec", "weights_digest", "built_at", "bbox")}
-    info.pop("index_id", None)
-    return IndexInfo(index_id=index.index_id, count=int(known["count"] or 0), kind=str(known["kind"]),
-                     spec=known["spec"] or {}, weights_digest=str(known["weights_digest"]),
-                     built_at=None if known["built_at"] is None else str(known["built_at"]),
-                     bbox=known["bbox"], extra=info)
+    runs = info.get("runs") or {}
+    return IndexInfo(index_id=index.index_id, count=int(info.get("count") or 0),
+                     kind=str(info.get("kind")), spec=info.get("spec") or {},
+                     weights_digest=str(info.get("weights_digest")),
+                     built_at=None if info.get("built_at") is None else str(info["built_at"]),
+                     bbox=info.get("bbox"),
+                     runs={str(k): int(v) for k, v in runs.items()} if isinstance(runs, dict) else {})
