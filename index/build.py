@@ -24,14 +24,17 @@ from typing import Protocol
 
 import numpy as np
 
+from datasets.errors import DatasetError
 from datasets.files import replace_dir, staging_dir
 from index import kinds
 from index.clouds import CloudReader, CloudWriter, StoredCloud
 from index.errors import IndexError_, IndexMismatchError
 from index.lock import writer_lock
+from index.manifest import write_manifest
 from index.records import SubmapRecord
-from index.sources import MapItem, read_map
+from index.sources import MapItem, read_source
 from index.store import MapIndex, write_index_dir
+from model.errors import PointCountError
 from model.io import read_scan
 from model.preprocess import PrepareConfig, prepare
 from model.spec import DescriptorSpec
@@ -58,6 +61,12 @@ class EncoderLike(Protocol):
     def encode(self, clouds: np.ndarray) -> np.ndarray: ...
 
 
+def scan_dir_for(out_dir: Path) -> Path:
+    """Where the keyframe scans of a bag are kept while an index of it is built."""
+    out_dir = Path(out_dir)
+    return out_dir.parent / f".{out_dir.name}.scans"
+
+
 def work_dir_for(out_dir: Path) -> Path:
     """Where partial results of a build of ``out_dir`` are kept until it completes."""
     out_dir = Path(out_dir)
@@ -66,7 +75,7 @@ def work_dir_for(out_dir: Path) -> Path:
 
 def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, *, kind: str = "auto",
                 batch_size: int = 16, workers: int = 2, progress: bool = True, fmt: str | None = None,
-                prepare_config: PrepareConfig | None = None, resume: bool = True) -> dict:
+                prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None) -> dict:
     """Encode every scan of ``map_dir`` and write a complete index to ``out_dir``.
 
     Args:
@@ -80,21 +89,24 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         fmt: scan format for a plain folder (default: from the suffix).
         prepare_config: preprocessing of raw scans (benchmark-form clouds pass through).
         resume: reuse batches encoded by an interrupted build of the same ``out_dir``.
+        drive_options: ``index.drives.DriveOptions`` for a bag or a scan folder with a trajectory.
 
     Returns:
-        A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput.
+        A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput,
+        and for a recorded drive its description (``drive``: sensor, poses, keyframes).
     """
     Path(out_dir).resolve().parent.mkdir(parents=True, exist_ok=True)  # a new index may need its parent
     with writer_lock(out_dir, "build"):
         t0 = time.perf_counter()
         out_dir = Path(out_dir)
-        layout, items = read_map(map_dir, fmt)
+        layout, items, drive = read_source(map_dir, fmt, drive_options, scan_dir_for(out_dir))
         prepare_config = prepare_config or PrepareConfig()
         chosen, reason = kinds.choose_kind(kind, len(items))
         log.info("index kind %s (%s)", chosen, reason)
         descriptors, stored, stats = encode_items(items, encoder, work_dir_for(out_dir), batch_size=batch_size,
                                                   workers=workers, progress=progress,
                                                   prepare_config=prepare_config, resume=resume)
+        items = kept_items(items, stats, map_dir)
         ids = np.arange(len(items), dtype=np.int64)
         clouds = CloudWriter()
         for i, cloud in zip(ids, stored, strict=True):
@@ -105,17 +117,19 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         records = [_record(int(i), it) for i, it in zip(ids, items, strict=True)]
         manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
                            next_id=len(items), sources=[str(Path(map_dir).resolve())],
-                           preprocess=prepare_config.to_dict(), kind_requested=kind, clouds=clouds)
+                           preprocess=prepare_config.to_dict(), kind_requested=kind, clouds=clouds,
+                           drives=[drive] if drive else None)
         shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
+        shutil.rmtree(scan_dir_for(out_dir), ignore_errors=True)
         wall = time.perf_counter() - t0
         return {"index_dir": str(out_dir), "index_id": manifest["index_id"], "layout": layout,
                 "count": len(items), "kind": chosen, "kind_reason": reason, **stats,
-                "total_s": round(wall, 3)}
+                "total_s": round(wall, 3), "drive": drive}
 
 
 def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLike, *, batch_size: int = 16,
                  workers: int = 2, progress: bool = True, fmt: str | None = None,
-                 prepare_config: PrepareConfig | None = None, resume: bool = True) -> dict:
+                 prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None) -> dict:
     """Append the scans of ``more_dir`` to an existing index (new ids follow the largest ever used).
 
     Scans whose source file is already in the index are skipped. The index must have been
@@ -133,14 +147,16 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
             clouds = _copy_clouds(index_dir, {r.id for r in records})
         finally:
             current.close()
-        layout, items = read_map(more_dir, fmt)
+        layout, items, drive = read_source(more_dir, fmt, drive_options, scan_dir_for(index_dir))
         known = {r.source for r in records}
-        fresh = [it for it in items if str(it.path.resolve()) not in known]
+        fresh = [it for it in items if it.source_name not in known]
         if len(fresh) < len(items):
             log.info("skipping %d scans already in the index", len(items) - len(fresh))
         descriptors, stored, stats = encode_items(fresh, encoder, work_dir_for(index_dir), batch_size=batch_size,
                                                   workers=workers, progress=progress,
                                                   prepare_config=prepare_config, resume=resume)
+        present = len(items) - len(fresh)
+        fresh = kept_items(fresh, stats, more_dir) if fresh else fresh
         next_id = int(manifest.get("next_id", max((r.id for r in records), default=-1) + 1))
         ids = np.arange(next_id, next_id + len(fresh), dtype=np.int64)
         kind, params = manifest["kind"], manifest["params"]
@@ -165,10 +181,12 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
                                params=params, next_id=next_id + len(fresh),
                                sources=manifest.get("sources", []) + [str(Path(more_dir).resolve())],
                                preprocess=prepare_config.to_dict(),
-                               kind_requested=manifest.get("kind_requested"), clouds=clouds)
+                               kind_requested=manifest.get("kind_requested"), clouds=clouds,
+                               drives=manifest.get("drives", []) + ([drive] if drive else []))
         shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
+        shutil.rmtree(scan_dir_for(index_dir), ignore_errors=True)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
-                "added": len(fresh), "skipped": len(items) - len(fresh), "count": len(records),
+                "added": len(fresh), "skipped": present, "count": len(records),
                 "kind": kind, "kind_reason": switch[1] if switch else "kept",
                 "ids": [int(ids[0]), int(ids[-1])] if len(ids) else [], **stats}
 
@@ -216,7 +234,8 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
                                params=params if switch is not None else (params or manifest["params"]),
                                next_id=manifest["next_id"], sources=manifest.get("sources", []),
                                preprocess=manifest.get("preprocess", {}),
-                               kind_requested=manifest.get("kind_requested"), clouds=clouds)
+                               kind_requested=manifest.get("kind_requested"), clouds=clouds,
+                               drives=manifest.get("drives"))
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
                 "count": len(kept_records), "kind": kind}
 
@@ -225,11 +244,12 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
                  workers: int = 2, progress: bool = True, prepare_config: PrepareConfig | None = None,
                  resume: bool = True) -> tuple[np.ndarray, list[StoredCloud | None], dict]:
     """Descriptors and registration clouds of ``items`` in their order, encoding only what
-    ``work_dir`` does not hold yet.
+    ``work_dir`` does not hold yet. Items too sparse to encode are left out (their keys are in
+    ``stats["too_sparse"]``; :func:`kept_items` filters the list the same way).
 
     Returns:
-        ((n, dim) float32 descriptors, the items' stored clouds (None where a scan has too few
-        points to register), stats with encoded, resumed, encode_s, wall_s,
+        ((n, dim) float32 descriptors, the kept items' stored clouds (None where a scan has too
+        few points to register), stats with encoded, resumed, too_sparse, encode_s, wall_s,
         submaps_per_s and encoder_busy, the share of the wall time spent inside the encoder).
     """
     if batch_size < 1:
@@ -270,10 +290,16 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
         # tqdm shows s/submap below one a second; say submaps/s always
         bar.set_postfix_str(f"{(bar.n - resumed) / (time.perf_counter() - t0):.2f} submaps/s")
 
+    skipped: list[str] = []  # the items' names (MapItem.key), for the summary and kept_items
+    names = {k: it.key for k, it in todo}
     try:
         batch: list[tuple[str, np.ndarray, StoredCloud | None]] = []
         for key, (cloud, stored) in _prepared(todo, workers, prepare_config,
                                               window=max(2 * batch_size, 4 * workers)):
+            if cloud is None:  # too sparse: see load_entry
+                skipped.append(names[key])
+                bar.update(1)
+                continue
             batch.append((key, cloud, stored))
             if len(batch) == batch_size:
                 flush(batch)
@@ -283,11 +309,14 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
     finally:
         bar.close()
     wall = time.perf_counter() - t0
+    keys = [k for k in keys if k in done]
     descriptors = (np.stack([done[k][0] for k in keys]).astype(np.float32) if keys
                    else np.zeros((0, spec.dim), np.float32))
     stored = [done[k][1] for k in keys]
+    if skipped:
+        log.warning("left out %d of %d scans with too few points after preprocessing", len(skipped), len(items))
     stats = {
-        "encoded": len(todo), "resumed": resumed, "encode_s": round(encode_s, 3), "wall_s": round(wall, 3),
+        "encoded": len(todo) - len(skipped), "resumed": resumed, "too_sparse": skipped, "encode_s": round(encode_s, 3), "wall_s": round(wall, 3),
         "submaps_per_s": round(len(todo) / wall, 2) if len(todo) and wall > 0 else None,
         "encoder_submaps_per_s": round(len(todo) / encode_s, 2) if len(todo) and encode_s > 0 else None,
         "encoder_busy": round(encode_s / wall, 3) if wall > 0 and len(todo) else None,
@@ -320,15 +349,35 @@ def _prepared(todo: list[tuple[str, MapItem]], workers: int, config: PrepareConf
                 fut.cancel()
 
 
+def kept_items(items: list[MapItem], stats: dict, source: str | Path) -> list[MapItem]:
+    """``items`` without those :func:`encode_items` left out; an error when none is left."""
+    skipped = set(stats.get("too_sparse", ()))
+    kept = [it for it in items if it.key not in skipped]
+    if items and not kept:
+        raise DatasetError(f"{source}: none of its {len(items)} scans has enough points left after "
+                           f"preprocessing to be encoded (first: {items[0].key})")
+    return kept
+
+
 def load_cloud(item: MapItem, config: PrepareConfig) -> np.ndarray:
     """Read one scan and bring it into the network's input form."""
     return prepare(read_scan(item.path, item.fmt), config)
 
 
-def load_entry(item: MapItem, config: PrepareConfig) -> tuple[np.ndarray, StoredCloud | None]:
-    """One scan's network input and its registration cloud (None when too sparse to register)."""
+def load_entry(item: MapItem, config: PrepareConfig) -> tuple[np.ndarray | None, StoredCloud | None]:
+    """One scan's network input and its registration cloud (None when too sparse to register).
+
+    A scan with too few points left after preprocessing (a narrow-view sensor facing a wall, a
+    keyframe in an open field) gives ``(None, None)``: the build leaves it out and says so,
+    instead of failing a whole map for one frame. Unreadable files still raise.
+    """
     points = read_scan(item.path, item.fmt)
-    return prepare(points, config), registration_cloud(points, benchmark_form=item.fmt == "oxford")
+    try:
+        cloud = prepare(points, config)
+    except PointCountError as e:
+        log.warning("leaving out %s: %s", item.key, e)
+        return None, None
+    return cloud, registration_cloud(points, benchmark_form=item.fmt == "oxford")
 
 
 def registration_cloud(points: np.ndarray, *, benchmark_form: bool = False,
@@ -358,20 +407,23 @@ def _copy_clouds(index_dir: Path, keep: set[int]) -> CloudWriter:
 
 
 def _record(submap_id: int, it: MapItem) -> SubmapRecord:
-    return SubmapRecord(id=submap_id, source=str(it.path.resolve()), run=it.run, timestamp=int(it.timestamp),
+    return SubmapRecord(id=submap_id, source=it.source_name, run=it.run, timestamp=int(it.timestamp),
                         x=float(it.x), y=float(it.y), z=float(it.z), qw=it.qw, qx=it.qx, qy=it.qy,
                         qz=it.qz, yaw=it.yaw)
 
 
 def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: str, params: dict,
             next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None,
-            clouds: CloudWriter | None = None) -> dict:
+            clouds: CloudWriter | None = None, drives: list[dict] | None = None) -> dict:
     staged = staging_dir(target)
     try:
         manifest = write_index_dir(staged, index, records, spec=encoder.spec, encoder_config=encoder.config,
                                    weights_digest=encoder.weights_digest, kind=kind, params=params,
                                    next_id=next_id, sources=sources, preprocess=preprocess,
                                    kind_requested=kind_requested, clouds=clouds)
+        if drives:  # what the recorded drives were (sensor, poses, keyframes); not part of the index id
+            manifest["drives"] = drives
+            write_manifest(staged, manifest)
         replace_dir(staged, target)
     finally:
         shutil.rmtree(staged, ignore_errors=True)

@@ -58,8 +58,16 @@ def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m
     return summary
 
 
-def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries: int, gap: int,
-               seed: int, progress: bool) -> dict:
+def revisit_trials(mi: MapIndex, *, radius_m: float = 5.0, k: int = 10, max_queries: int = 200, gap: int = 50,
+                   seed: int = 0, progress: bool = True, desc: str = "calibrating") -> dict:
+    """The map's own revisits as queries, answered by descriptor search and by verification.
+
+    Shared by ``calibrate`` (which fits the confidence on them) and ``index.report`` (which
+    reports recall and precision). Returns parallel lists, one item per query that had a
+    candidate: ``query`` (id), ``top1``/``top1_score`` (the best allowed descriptor match),
+    ``top1_correct``, ``answer`` (best after verification), ``inliers``, ``fitness``,
+    ``correct`` (verified answer within ``radius_m``), ``mapped`` (the map holds the place).
+    """
     if not mi.has_clouds:
         raise IndexError_(f"{mi.index_dir}: stores no registration clouds (built before verification "
                           "existed); rebuild it with rpr-index build to calibrate it")
@@ -81,13 +89,16 @@ def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries
     sample = [pool[i] for i in sorted(rng.choice(len(pool), size=min(max_queries, len(pool)), replace=False))]
     positions = np.array([(r.x, r.y, r.z) for r in records])
     cfg = RegistrationConfig()
-    scores, fitness, correct, mapped = [], [], [], []
+    out: dict[str, list] = {name: [] for name in ("query", "top1", "top1_score", "top1_correct", "answer",
+                                                  "inliers", "fitness", "correct", "mapped")}
 
     from tqdm import tqdm
 
-    for q in tqdm(sample, desc="calibrating", unit="query", disable=not progress, dynamic_ncols=True):
-        _, found = mi.search(vectors[row_of[q.id]][None, :], min(len(records), k + 4 * gap + 1))
-        cands = [int(c) for c in found[0] if c >= 0 and allowed(q, by_id[int(c)])][:k]
+    for q in tqdm(sample, desc=desc, unit="query", disable=not progress, dynamic_ncols=True):
+        found_scores, found = mi.search(vectors[row_of[q.id]][None, :], min(len(records), k + 4 * gap + 1))
+        ranked = [(int(c), float(sc)) for c, sc in zip(found[0], found_scores[0], strict=True)
+                  if c >= 0 and allowed(q, by_id[int(c)])]
+        cands = [c for c, _ in ranked][:k]
         near = np.linalg.norm(positions - (q.x, q.y, q.z), axis=1) <= radius_m
         has_place = any(allowed(q, records[i]) for i in np.nonzero(near)[0])
         stored = [(c, mi.cloud(c)) for c in cands]
@@ -98,10 +109,24 @@ def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries
         results = verify_candidates(query, [RegCloud.from_compact(s.arrays) for _, s in stored], cfg)
         best = max(range(len(results)), key=lambda i: (results[i].inliers, results[i].fitness, -i))
         answer = by_id[stored[best][0]]
-        scores.append(results[best].inliers)
-        fitness.append(results[best].fitness)
-        correct.append(math.dist((answer.x, answer.y, answer.z), (q.x, q.y, q.z)) <= radius_m)
-        mapped.append(has_place)
+        top = by_id[ranked[0][0]]
+        out["query"].append(q.id)
+        out["top1"].append(top.id)
+        out["top1_score"].append(ranked[0][1])
+        out["top1_correct"].append(math.dist((top.x, top.y, top.z), (q.x, q.y, q.z)) <= radius_m)
+        out["answer"].append(answer.id)
+        out["inliers"].append(results[best].inliers)
+        out["fitness"].append(results[best].fitness)
+        out["correct"].append(math.dist((answer.x, answer.y, answer.z), (q.x, q.y, q.z)) <= radius_m)
+        out["mapped"].append(has_place)
+    return out
+
+
+def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries: int, gap: int,
+               seed: int, progress: bool) -> dict:
+    trials = revisit_trials(mi, radius_m=radius_m, k=k, max_queries=max_queries, gap=gap, seed=seed,
+                            progress=progress)
+    scores, correct, mapped = trials["inliers"], trials["correct"], trials["mapped"]
     if len(scores) < 10 or not any(correct) or all(correct):
         raise IndexError_(f"{mi.index_dir}: {len(scores)} calibration queries, {sum(correct)} of them answered "
                           "right; need at least 10 with both right and wrong answers (a map with revisits)")

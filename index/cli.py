@@ -71,6 +71,10 @@ def _parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("map_dir", type=Path, metavar="MAP_DIR")
     b.add_argument("--out", type=Path, required=True, metavar="INDEX_DIR", help="index directory (replaced atomically)")
+    b.add_argument("--sensor", default=None, metavar="NAME[:handheld]",
+                   help="the LiDAR the scans come from, for their preprocessing (hdl64e, vlp16, hdl32e, "
+                        "os1-128, os0-64, livox; ':handheld' for any orientation); default: hdl64e on a "
+                        "vehicle. Queries are prepared the same way (the manifest keeps it)")
     b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf"), default="auto",
                    help="auto (default): flat (exact) up to 200k submaps, IVF beyond")
     encoding_args(b)
@@ -114,6 +118,20 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("-k", type=int, default=10, help="candidates verified per query (default 10)")
     c.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     c.add_argument("--json", action="store_true")
+
+    rp = sub.add_parser("report", help="how well the map will localise, from its own revisits: recall@1, "
+                                       "precision-recall, F1max, a recommended threshold (Markdown, JSON, plot)")
+    rp.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    rp.add_argument("--out", type=Path, default=None, help="report folder (default: INDEX_DIR.report beside it)")
+    rp.add_argument("--target-precision", type=float, default=0.99,
+                    help="precision the recommended threshold is set for (default 0.99)")
+    rp.add_argument("--radius", type=float, default=5.0, help="a right answer is within this many metres (default 5)")
+    rp.add_argument("--queries", type=int, default=200, help="map entries tried as queries (default 200)")
+    rp.add_argument("--gap", type=int, default=50,
+                    help="with one run, entries this close along the drive are not a revisit (default 50)")
+    rp.add_argument("-k", type=int, default=10, help="candidates verified per query (default 10)")
+    rp.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    rp.add_argument("--json", action="store_true", help="print the JSON report instead of the Markdown")
     return p
 
 
@@ -169,17 +187,27 @@ def _encoder_for_building(args):
 
 def _build(args) -> int:
     from index.build import build_index
+    from model.sensors import prepare_config
 
+    config = prepare_config(args.sensor) if args.sensor else None  # ConfigError (exit 8) names the known ones
     encoder = _encoder_for_building(args)
     s = build_index(args.map_dir, args.out, encoder, kind=args.kind, batch_size=args.batch_size,
                     workers=args.workers, progress=not args.no_progress, fmt=args.format,
-                    resume=not args.no_resume, drive_options=_drive_options(args))
+                    resume=not args.no_resume, drive_options=_drive_options(args), prepare_config=config)
     _print_drive(s.get("drive"))
     print(f"index kind: {s['kind']} ({s['kind_reason']})")
     print(f"built {s['index_dir']}: {s['count']} submaps ({s['layout']} layout), id {s['index_id']}")
     print(f"encoded {s['encoded']} (resumed {s['resumed']}) at {s['submaps_per_s']} submaps/s, "
           f"encoder busy {s['encoder_busy']}, total {s['total_s']} s")
+    _print_too_sparse(s)
     return 0
+
+
+def _print_too_sparse(summary: dict) -> None:
+    sparse = summary.get("too_sparse") or []
+    if sparse:
+        shown = ", ".join(sparse[:5]) + (f" and {len(sparse) - 5} more" if len(sparse) > 5 else "")
+        print(f"left out {len(sparse)} scans with too few points after preprocessing: {shown}")
 
 
 def _drive_options(args):
@@ -220,6 +248,7 @@ def _add(args) -> int:
     print(f"added {s['added']} submaps (ids {s['ids'][0]}-{s['ids'][1]}), skipped {s['skipped']} already present; "
           f"{s['count']} in all, id {s['index_id']}" if s["added"] else
           f"nothing added ({s['skipped']} already present); {s['count']} in all")
+    _print_too_sparse(s)
     return 0
 
 
@@ -316,7 +345,7 @@ def _query(args) -> int:
         else:
             hits = hits[:args.k]
     if args.json:
-        out = {"index_id": idx.index_id, "scan": str(args.scan),
+        out: dict = {"index_id": idx.index_id, "scan": str(args.scan),
                "results": [{"rank": n + 1, "score": s, **r.to_dict()} for n, (s, r) in enumerate(hits)]}
         if verdict is not None:
             best = verdict.candidates[0] if verdict.candidates else None
@@ -362,8 +391,26 @@ def _calibrate(args) -> int:
     return 0
 
 
+def _report(args) -> int:
+    from index.report import write_report
+
+    if not 0 < args.target_precision <= 1:
+        from model.errors import ConfigError
+
+        raise ConfigError(f"--target-precision must be in (0, 1], found {args.target_precision}")
+    report = write_report(args.index_dir, args.out, radius_m=args.radius, k=args.k, max_queries=args.queries,
+                          gap=args.gap, target_precision=args.target_precision, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(Path(report["markdown"]).read_text(), end="")
+    print(f"\nwrote {report['markdown']}, {report['json']}" + (f", {report['plot']}" if report["plot"] else
+                                                               f" ({report['plot_note']})"))
+    return 0
+
+
 _COMMANDS = {"build": _build, "add": _add, "remove": _remove, "info": _info, "verify": _verify, "query": _query,
-             "calibrate": _calibrate}
+             "calibrate": _calibrate, "report": _report}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -15,6 +15,9 @@ Three layouts are recognised, in this order:
    ``poses.txt`` there or ``../../poses/<seq>.txt``), or a dataset root holding
    ``sequences/<seq>/`` (every sequence with poses becomes a run). Poses are converted to the
    Velodyne frame of the first scan (x forward, y left, z up); timestamps are microseconds.
+4. A recorded drive (``index.drives``): a ROS 1 bag, a ROS 2 bag folder (sqlite3 or MCAP), a
+   bare ``.mcap`` file, or a folder of PCD/PLY scans with a TUM or KITTI trajectory file;
+   keyframes every ``DriveOptions.keyframe_m`` metres become the map.
 """
 
 from __future__ import annotations
@@ -54,6 +57,11 @@ class MapItem:
     qy: float | None = None
     qz: float | None = None
     yaw: float | None = None
+    source: str | None = None  # the name stored in the index (default: the resolved path)
+
+    @property
+    def source_name(self) -> str:
+        return self.source or str(Path(self.path).resolve())
 
 
 def detect_layout(map_dir: Path) -> str:
@@ -73,17 +81,31 @@ def detect_layout(map_dir: Path) -> str:
     )
 
 
-def read_map(map_dir: str | Path, fmt: str | None = None) -> tuple[str, list[MapItem]]:
-    """The layout name and the scans of a map, in a deterministic order (run, then timestamp).
+def read_map(map_dir: str | Path, fmt: str | None = None, options=None,
+             scan_dir: Path | None = None) -> tuple[str, list[MapItem]]:
+    """The layout name and the scans of a map (see :func:`read_source`)."""
+    layout, items, _ = read_source(map_dir, fmt, options, scan_dir)
+    return layout, items
+
+
+def read_source(map_dir: str | Path, fmt: str | None = None, options=None,
+                scan_dir: Path | None = None) -> tuple[str, list[MapItem], dict | None]:
+    """The layout name and the scans of a map, in a deterministic order (run, then timestamp),
+    and for a recorded drive a description of it (sensor, poses, keyframes) for the manifest.
 
     Args:
         map_dir: the map folder.
         fmt: scan format for a plain folder (default: from each file's suffix).
+        options: ``index.drives.DriveOptions`` for a recorded drive (topic, poses, keyframes).
+        scan_dir: where a bag's keyframe scans are written (required for a bag).
 
     Raises:
         DatasetError: unknown layout, missing files, malformed pose rows.
     """
     map_dir = Path(map_dir)
+    drive = _read_drive(map_dir, fmt, options, scan_dir)
+    if drive is not None:
+        return drive
     layout = detect_layout(map_dir)
     if layout == "submaps":
         items = _read_submaps(map_dir)
@@ -96,7 +118,40 @@ def read_map(map_dir: str | Path, fmt: str | None = None) -> tuple[str, list[Map
     keys = [it.key for it in items]
     if len(set(keys)) != len(keys):
         raise DatasetError(f"{map_dir}: the same scan is listed more than once")
-    return layout, items
+    return layout, items, None
+
+
+def _read_drive(map_dir: Path, fmt: str | None, options, scan_dir: Path | None):
+    """A bag, an MCAP file or a scan folder with a trajectory as (layout, items, info); None otherwise."""
+    from datasets.bags import is_bag
+    from index import drives
+
+    options = options or drives.DriveOptions()
+    if not map_dir.exists() and map_dir.suffix not in (".bag", ".mcap", ".db3"):
+        return None  # detect_layout says what is missing
+    if is_bag(map_dir) or (map_dir.is_file() and not map_dir.suffix):
+        if scan_dir is None:
+            raise DatasetError(f"{map_dir}: reading a bag needs a folder for its keyframe scans (scan_dir)")
+        scans, info = drives.read_bag_drive(map_dir, Path(scan_dir), options)
+        fields = drives.drive_items(scans, map_dir.name.split(".")[0] or map_dir.name, lambda p: "npy")
+        return "bag", [MapItem(**f) for f in fields], info
+    if map_dir.is_file():
+        raise DatasetError(f"{map_dir}: a file that is not a recording; expected a .bag, .mcap or .db3 file, "
+                           "a ROS 2 bag folder or a map folder")
+    if options.trajectory is None:
+        try:
+            detect_layout(map_dir)
+            return None
+        except DatasetError as e:
+            if drives.find_trajectory(map_dir) is None:
+                raise DatasetError(f"{e}; nor a trajectory file ({', '.join(drives.TRAJECTORY_NAMES)}) for a "
+                                   "folder of scans (or --trajectory FILE)") from None
+    scans, info = drives.read_folder_drive(map_dir, options)
+    fields = drives.drive_items(scans, map_dir.name, lambda p: fmt or format_from_suffix(p))
+    for f in fields:
+        f["key"] = _rel(f["path"], map_dir)
+        f["source"] = None
+    return "scan folder + trajectory", [MapItem(**f) for f in fields], info
 
 
 def _read_submaps(map_dir: Path) -> list[MapItem]:

@@ -112,3 +112,31 @@ def test_real_encoder_round_trip(tmp_path, capsys, monkeypatch):
         top = json.loads(out)["results"][0]
         assert code == 0 and top["id"] == n and top["score"] > 0.999
     assert _run(capsys, "verify", idx)[0] == 0
+
+
+def test_build_takes_a_sensor_profile_and_keeps_it_for_queries(tmp_path, capsys):
+    """--sensor sets the preprocessing; a bad name is a config error (exit 8) naming the known ones."""
+    import json
+
+    import numpy as np
+
+    from index.cli import main
+    from model.io import write_kitti
+    from model.sensors import prepare_config
+
+    rng = np.random.default_rng(1)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    rows = ["file,timestamp,x,y,z,yaw"]
+    for i in range(2):
+        pts = np.c_[rng.uniform(-30, 30, (20000, 2)), rng.uniform(-1.5, 8, 20000)]
+        write_kitti(scans / f"{i}.bin", pts)
+        rows.append(f"{i}.bin,{i},{5.0 * i},0,0,0")
+    (scans / "poses.csv").write_text("\n".join(rows) + "\n")
+    assert main(["build", str(scans), "--out", str(tmp_path / "bad"), "--sensor", "hdl65", "--no-progress"]) == 8
+    assert "vlp16" in capsys.readouterr().err
+    assert main(["build", str(scans), "--out", str(tmp_path / "idx"), "--sensor", "os0-64:handheld",
+                 "--no-progress", "--workers", "0"]) == 0
+    manifest = json.loads((tmp_path / "idx" / "manifest.json").read_text())
+    assert manifest["preprocess"] == prepare_config("os0-64:handheld").to_dict()
+    assert manifest["preprocess"]["gravity"] == "unknown"
