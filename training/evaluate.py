@@ -92,6 +92,12 @@ def euclidean_retrieval(database: np.ndarray, queries: np.ndarray, k: int) -> np
     return np.argsort(d2, axis=1, kind="stable")[:, :k]
 
 
+def euclidean_distance(candidates: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Euclidean distance from one descriptor to each of several: (C, ...) and (...) -> (C,)."""
+    c = np.asarray(candidates, dtype=np.float64).reshape(len(candidates), -1)
+    return np.linalg.norm(c - np.asarray(query, dtype=np.float64).reshape(1, -1), axis=1)
+
+
 def retrieval_from_distance(distance: Callable[[Any, Any], np.ndarray]) -> Retrieve:
     """A retrieval function from ``distance(db, queries) -> (Q, D)`` (smaller is nearer)."""
 
@@ -250,6 +256,9 @@ class Method:
         retrieve: ``(db, queries, k) -> (Q, k)`` indices; Euclidean by default.
         info: anything worth recording beside the figures (weights digest, config).
         batch_size: clouds per ``embed`` call, to bound memory.
+        distance: ``(candidates (C, ...), query (...)) -> (C,)`` in the order ``retrieve``
+            ranks by; thresholds the top-1 answer in the revisit protocol's precision-recall
+            curve. None: Euclidean.
     """
 
     name: str
@@ -257,6 +266,7 @@ class Method:
     retrieve: Retrieve = euclidean_retrieval
     info: dict = field(default_factory=dict)
     batch_size: int = 32
+    distance: Callable[[Any, Any], np.ndarray] | None = None
 
     def embed_all(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
         out = [

@@ -3,11 +3,25 @@
     rpr-eval --data DIR --out DIR [--model rprnet,pointnetvlad,scancontext]
              [--weights W] [--baseline-weights W] [--rotation none,yaw:180,so3|sweep]
              [--kitti ROOT] [--seed S] [--tag T]
+    rpr-eval --protocol revisit --data DIR [--kitti ROOT] --out DIR [--gap S] [--radius 5,10]
+             [--revisit-modes within,across] [--max-scans N] [--verify [--verify-k 10] ...]
 
 Results accumulate in ``OUT/results.json`` (one model per call is fine); ``results.md`` and
 ``recall.png`` are rewritten from all of them each time. On the real benchmark's folder (one
 holding ``oxford/``) each test set gets its own report in ``OUT/<set>/`` (``test_oxford``,
 ``test_business``, ...).
+
+``--protocol revisit`` (training/revisit.py) takes raw scans with poses (a dataset folder of
+runs with velodyne/ and scan_poses.csv, a KITTI sequence or root, keyframe folders with
+scans/ and poses.txt): query i searches the scans of its run at least --gap seconds older
+and the other runs in the same frame; a hit lies within --radius metres. It writes
+``OUT/revisit.json``, ``revisit.md`` and ``revisit-pr-<source>.png`` (R@1/5/25, F1max and its
+precision-recall curve, opposite-direction revisits, per sensor profile). ``--verify`` adds
+the verified evaluation (training/verified_eval.py): a map built by rpr-index from part of
+the scans (held-out regions and other runs, or the first --map-fraction of a sequence),
+the top --verify-k of each query re-ranked by registration; ``OUT/verified.json``,
+``verified.md``, ``verified-pr.png`` (R@1 before/after, pose error, matched precision and
+recall, unknown rate on unmapped queries, verification time).
 """
 
 from __future__ import annotations
@@ -65,10 +79,11 @@ def build_method(name: str, weights: str | None, tag: str | None = None):
                       info={"weights": weights, "weights_digest": weights_digest(model),
                             "config": model.config.to_dict()})
     if name == "scancontext":
-        from training.baselines.scan_context import ScanContext
+        from training.baselines.scan_context import ScanContext, column_shift_distances
 
         sc = ScanContext()
-        return Method(key, sc.embed, sc.retrieve, info={"config": sc.config.to_dict()})
+        return Method(key, sc.embed, sc.retrieve, info={"config": sc.config.to_dict()},
+                      distance=lambda cands, q: column_shift_distances(q, cands)[0])
     raise ConfigError(f"--model must be one of {', '.join(MODELS)}, found {name!r}")
 
 
@@ -94,16 +109,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.data is None and args.kitti is None:
         raise ConfigError("expected --data DIR or --kitti ROOT (or both), found neither")
 
-    def weights_for(m: str) -> str | None:
-        if m == "pointnetvlad":
-            from training.baselines import DEFAULT_BASELINE_WEIGHTS
-
-            given = args.baseline_weights or (args.weights if "rprnet" not in models else None)
-            # the packaged baseline (trained on the simulated town) unless told otherwise
-            return given or (str(DEFAULT_BASELINE_WEIGHTS) if DEFAULT_BASELINE_WEIGHTS.is_file() else None)
-        return args.weights if m == "rprnet" else None
-
-    methods = [build_method(m, weights_for(m), args.tag) for m in models]
+    methods = [build_method(m, _weights_for(args, m, models), args.tag) for m in models]
     results: dict = {"seed": args.seed, "protocol": {"top_k": 25, "match_radius_m": 25.0}}
     if args.data is not None:
         test_sets = load_eval_runs(args.data)
@@ -132,6 +138,114 @@ def run(args: argparse.Namespace) -> dict:
 
 
 
+def run_revisit(args: argparse.Namespace) -> dict:
+    """The revisit protocol (and with ``--verify`` the verified evaluation) on every source."""
+    import json
+
+    from datasets.layout import read_dataset_json
+    from model.errors import ConfigError
+    from model.rotation import RotationSetting
+    from training import revisit, verified_eval
+
+    models = _split(args.model)
+    for m in models:
+        if m not in MODELS:
+            raise ConfigError(f"--model must be one of {', '.join(MODELS)}, found {m!r}")
+    rotations = expand_rotations(args.rotation)
+    for r in rotations:
+        RotationSetting.parse(r)
+    try:
+        radii = [float(r) for r in _split(args.radius)]
+    except ValueError:
+        raise ConfigError(f"--radius takes metres, comma-separated; found {args.radius}") from None
+    modes = _split(args.revisit_modes)
+    if not radii or any(r <= 0 for r in radii) or args.gap < 0:
+        raise ConfigError(f"expected positive --radius and --gap >= 0, found {radii} and {args.gap}")
+    if any(m not in revisit.MODES for m in modes) or not modes:
+        raise ConfigError(f"--revisit-modes takes {', '.join(revisit.MODES)}, found {args.revisit_modes}")
+    sources = [p for p in (args.data, args.kitti) if p is not None]
+    if not sources:
+        raise ConfigError("expected --data DIR or --kitti ROOT (scans with poses), found neither")
+    progress = args.verbose or sys.stderr.isatty()
+    methods = [build_method(m, _weights_for(args, m, models), args.tag) for m in models]
+    out: dict = {"protocol": {"name": "revisit", "gap_s": args.gap, "radii_m": radii, "modes": modes,
+                              "rotations": rotations, "seed": args.seed, "max_scans_per_run": args.max_scans},
+                 "models": {m.name: m.info for m in methods}, "datasets": {}}
+    verified: dict = {"datasets": {}}
+    args.out.mkdir(parents=True, exist_ok=True)
+    for source in sources:
+        name = source.resolve().name
+        every = revisit.load_scans(source)
+        scans = revisit.thin(every, args.max_scans)
+        data = revisit.revisit_data(name, scans, args.gap, modes, radii, cross_sensor=args.cross_sensor)
+
+        def keep(partial: dict, name: str = name, data=data, where: str = str(source)) -> None:
+            # after each rotation setting: a long run that is stopped leaves what it measured
+            out["datasets"][name] = {"source": where, "summary": revisit.summary(data), **partial}
+            _write_revisit(out, args.out, radii)
+
+        result = revisit.evaluate_revisits(methods, data, rotations, seed=args.seed, progress=progress,
+                                           on_setting=keep)
+        keep(result)
+        if args.verify:
+            from model.encoder import Encoder, default_workers
+
+            weights = _weights_for(args, "rprnet", models)
+            enc = (Encoder.from_config(seed=0, workers=default_workers()) if weights == "seeded"
+                   else Encoder.from_pretrained(weights=weights, workers=default_workers()))
+            meta = read_dataset_json(source) or {}
+            map_runs = _split(args.map_runs) if args.map_runs else None
+            # one map per frame (places of different sequences never mix), of one sensor: the
+            # one named, else each frame's first
+            if args.verify_profile and args.verify_profile not in data.profiles:
+                raise ConfigError(f"--verify-profile {args.verify_profile!r} is not among {', '.join(data.profiles)}")
+            frames = sorted({s.frame for s in every})
+            for frame in frames:
+                profiles = sorted({s.profile for s in every if s.frame == frame})
+                profile = args.verify_profile or profiles[0]
+                if profile not in profiles:
+                    continue
+                # the map keeps every scan (--max-scans thins the revisit protocol only); the
+                # queries are thinned by --verify-queries
+                group = [s for s in every if s.frame == frame and s.profile == profile]
+                label = name if len(frames) == 1 else f"{name}/{group[0].run if len({s.run for s in group}) == 1 else frame}"
+                verified["datasets"][label] = verified_eval.evaluate_verified(
+                    group, enc, settings=rotations, regions=meta.get("test_regions") or [], map_runs=map_runs,
+                    map_fraction=args.map_fraction, k=args.verify_k, radius=radii[0],
+                    max_queries=args.verify_queries, calibrate_map=not args.no_calibrate,
+                    unmapped_radius=args.unmapped_radius,
+                    calibration_queries=args.calibration_queries, seed=args.seed, progress=progress)
+                verified["datasets"][label].update(source=str(source), profile=profile)
+            verified["weights"] = getattr(enc, "source", weights)
+    if args.verify:
+        (args.out / "verified.json").write_text(json.dumps(verified, indent=1, sort_keys=True) + "\n")
+        (args.out / "verified.md").write_text(verified_eval.markdown(verified))
+        verified_eval.plot_pr(verified, args.out / "verified-pr.png")
+        out["verified"] = verified
+    return out
+
+
+def _write_revisit(out: dict, folder: Path, radii: list[float]) -> None:
+    import json
+
+    from training import revisit
+
+    (folder / "revisit.json").write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
+    (folder / "revisit.md").write_text(revisit.markdown(out))
+    for name, ds in out["datasets"].items():
+        revisit.plot_pr(ds, folder / f"revisit-pr-{name}.png", radius=f"{radii[0]:g}")
+
+
+def _weights_for(args: argparse.Namespace, m: str, models: list[str]) -> str | None:
+    if m == "pointnetvlad":
+        from training.baselines import DEFAULT_BASELINE_WEIGHTS
+
+        given = args.baseline_weights or (args.weights if "rprnet" not in models else None)
+        # the packaged baseline (trained on the simulated town) unless told otherwise
+        return given or (str(DEFAULT_BASELINE_WEIGHTS) if DEFAULT_BASELINE_WEIGHTS.is_file() else None)
+    return args.weights if m == "rprnet" else None
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rpr-eval", description=__doc__.split("\n")[0], epilog=EXIT_HELP,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -155,6 +269,42 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="global seed of the per-file rotations")
     p.add_argument("--tag", default=None, help="suffix of the model names in the report")
     p.add_argument("-v", "--verbose", action="store_true", help="log progress")
+    r = p.add_argument_group("revisit protocol (--protocol revisit): raw scans with poses")
+    p.add_argument("--protocol", choices=("pointnetvlad", "revisit"), default="pointnetvlad",
+                   help="pointnetvlad: submaps of runs against each other (default); revisit: each raw "
+                        "scan searched among earlier scans and other runs (--data/--kitti are scan sources)")
+    r.add_argument("--gap", type=float, default=30.0,
+                   help="seconds a same-run candidate must precede its query (default 30)")
+    r.add_argument("--radius", action="append", default=None,
+                   help="metres within which a candidate is a true match (default 5,10; the first is "
+                        "the one plotted and used by --verify)")
+    r.add_argument("--revisit-modes", action="append", default=None,
+                   help="within (same run, --gap earlier), across (other runs of the same frame), or both "
+                        "(default within,across)")
+    r.add_argument("--max-scans", type=int, default=None,
+                   help="at most this many scans per run, evenly spread in time (default all)")
+    r.add_argument("--verify", action="store_true",
+                   help="also the verified evaluation: build a map with rpr-index, re-rank each query's "
+                        "top-k by registration, report R@1 before/after, pose error, matched/unknown, time")
+    r.add_argument("--verify-k", type=int, default=10, help="candidates verified per query (default 10)")
+    r.add_argument("--verify-queries", type=int, default=80,
+                   help="queries verified per map and rotation (default 80, evenly spread)")
+    r.add_argument("--map-fraction", type=float, default=0.5,
+                   help="a run alone in its frame: this first share of it is the map (default 0.5)")
+    r.add_argument("--map-runs", default=None,
+                   help="runs sharing a frame: these make the map (default the first run), minus the "
+                        "dataset's held-out test regions; the other runs are the queries")
+    r.add_argument("--unmapped-radius", type=float, default=25.0,
+                   help="--verify: a query with no map scan this close (metres) is from an unmapped place "
+                        "(default 25; between the first --radius and this it counts in neither)")
+    r.add_argument("--cross-sensor", action="store_true",
+                   help="let a query match scans of other sensor profiles (default: its own profile only)")
+    r.add_argument("--verify-profile", default=None,
+                   help="the sensor profile whose scans make the verified map and queries (default the first)")
+    r.add_argument("--calibration-queries", type=int, default=60,
+                   help="map entries rpr-index calibrate uses as queries (default 60)")
+    r.add_argument("--no-calibrate", action="store_true",
+                   help="keep the uncalibrated confidence instead of rpr-index calibrate on the map")
     return p
 
 
@@ -168,11 +318,24 @@ def main(argv: list[str] | None = None) -> int:
     args.model = args.model or ["rprnet"]
     args.rotation = args.rotation or ["none,yaw:180,so3"]
     args.kitti_rotation = args.kitti_rotation or ["none,so3"]
+    args.radius = args.radius or ["5,10"]
+    args.revisit_modes = args.revisit_modes or ["within,across"]
+    if args.verify and args.protocol != "revisit":
+        print("rpr-eval: error: --verify needs --protocol revisit", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     from model.errors import RprError
 
     try:
+        if args.protocol == "revisit":
+            run_revisit(args)
+            for name in ("revisit.md", "verified.md"):
+                if (args.out / name).is_file() and (name == "revisit.md" or args.verify):
+                    print((args.out / name).read_text())
+            print(f"wrote {args.out}/revisit.json, revisit.md, revisit-pr-*.png"
+                  + (", verified.json, verified.md, verified-pr.png" if args.verify else ""))
+            return 0
         results = run(args)
     except RprError as exc:
         print(f"rpr-eval: error [{exc.code}]: {exc}", file=sys.stderr)

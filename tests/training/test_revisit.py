@@ -1,0 +1,221 @@
+"""The revisit protocol and the verified evaluation, on a tiny synthetic sequence.
+
+The toy world is a street of seeded boxes over a ground plane; a scan is every surface point
+within 25 m of the sensor, in the sensor's frame (no occlusion), so two scans of one place
+share their points and register well. ``run00`` drives out and back (its way back revisits its
+way out facing the other way), ``run01`` drives out once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from datasets.errors import DatasetError
+from datasets.layout import write_json, write_scan_poses
+from model.io import write_kitti
+from training.evaluate import Method
+from training.revisit import (
+    RotationSetting,
+    Scan,
+    candidate_sets,
+    evaluate_revisits,
+    load_scans,
+    pose_matrix,
+    precision_recall,
+    revisit_data,
+    revisit_truth,
+    rotated_scan,
+    rotation_of,
+    score_revisits,
+)
+
+SPACING = 4.0  # metres between scans
+RANGE = 25.0
+
+
+def _world(rng: np.random.Generator) -> np.ndarray:
+    parts = []
+    gx, gy = np.meshgrid(np.arange(-30, 95, 1.0), np.arange(-30, 30, 1.0))
+    parts.append(np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)] + rng.normal(0, 0.01, (gx.size, 3)))
+    for _ in range(45):
+        c = np.array([rng.uniform(-25, 90), rng.choice([-1, 1]) * rng.uniform(5, 20)])
+        size = rng.uniform([1, 1, 1], [5, 5, 7])
+        n = int(size[:2].sum() * size[2] * 6)
+        face = rng.integers(0, 4, n)
+        u, h = rng.uniform(0, 1, n), rng.uniform(0, size[2], n)
+        x = np.where(face < 2, (u - 0.5) * size[0], np.where(face == 2, -0.5, 0.5) * size[0])
+        y = np.where(face >= 2, (u - 0.5) * size[1], np.where(face == 0, -0.5, 0.5) * size[1])
+        parts.append(np.c_[x + c[0], y + c[1], h])
+    return np.concatenate(parts)
+
+
+def _scan(world: np.ndarray, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    local = (world - pose[:3, 3]) @ pose[:3, :3]
+    local = local[np.linalg.norm(local, axis=1) < RANGE]
+    return local + rng.normal(0, 0.01, local.shape)
+
+
+def _drive(xs, yaw, t0):
+    return [(t0 + int(k * 1e6), float(x), 0.0, 1.7, yaw) for k, x in enumerate(xs)]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """A two-run dataset folder; run00 out and back, run01 out; a held-out region at x = 56."""
+    rng = np.random.default_rng(0)
+    world = _world(rng)
+    root = tmp_path_factory.mktemp("toy")
+    out = np.arange(0, 61, SPACING)
+    runs = {"run00": _drive(out, 0.0, 0) + _drive(out[::-1] + 1.0, math.pi, int(len(out) * 1e6)),
+            "run01": _drive(out + 1.0, 0.0, 10**9)}
+    for run, rows in runs.items():
+        (root / run / "velodyne").mkdir(parents=True)
+        for ts, x, y, z, yaw in rows:
+            write_kitti(root / run / "velodyne" / f"{ts}.bin", _scan(world, pose_matrix(x, y, z, yaw), rng))
+        write_scan_poses(root / run / "scan_poses.csv", rows)
+    write_json(root / "dataset.json", {"sensor": "toy64", "test_regions": [
+        {"northing": 0.0, "easting": 56.0, "half_width": 6.0}]})
+    return root
+
+
+def _histogram_method() -> Method:
+    """Rotation-invariant and cheap: the histogram of the prepared points' radii."""
+
+    def embed(clouds):
+        r = np.linalg.norm(clouds - clouds.mean(axis=1, keepdims=True), axis=2)
+        h = np.stack([np.histogram(x, bins=64, range=(0, 1))[0] for x in r]).astype(float)
+        return h / np.linalg.norm(h, axis=1, keepdims=True)
+
+    return Method("hist", embed)
+
+
+def _scans(positions, headings=None, runs=None, times=None, profiles=None, frames=None) -> list[Scan]:
+    n = len(positions)
+    headings = headings if headings is not None else [0.0] * n
+    return [Scan(f"r/{i}", (runs or ["a"] * n)[i], float((times or list(range(n)))[i]),
+                 pose_matrix(*positions[i], 0.0, headings[i]), None, "kitti", (profiles or ["p"] * n)[i],
+                 (frames or ["f"] * n)[i]) for i in range(n)]
+
+
+def test_candidates_respect_the_gap_the_frame_and_the_sensor():
+    scans = _scans([(0, 0, 0)] * 6, runs=["a", "a", "a", "b", "c", "a"], times=[0, 10, 40, 5, 5, 41],
+                   profiles=["p", "p", "p", "p", "p", "q"], frames=["f", "f", "f", "f", "g", "f"])
+    within = candidate_sets(scans, gap=30, modes=["within"])
+    assert within[2].tolist() == [0, 1] and within[1].tolist() == [] and within[5].tolist() == []
+    across = candidate_sets(scans, gap=30, modes=["across"])
+    assert across[0].tolist() == [3]  # run c lies in another frame, scan 5 is another sensor
+    both = candidate_sets(scans, gap=30, cross_sensor=True)
+    assert both[5].tolist() == [0, 1, 3]
+
+
+def test_truth_flags_opposite_revisits_only_when_every_match_faces_away():
+    scans = _scans([(0, 0, 0), (1, 0, 0), (3, 0, 0), (50, 0, 0)], headings=[0, math.pi, 0.1, 0])
+    pos = np.array([s.position for s in scans])
+    head = np.array([s.heading for s in scans])
+    cands = [np.array([], int), np.array([0]), np.array([0, 1]), np.array([0, 1, 2])]
+    t = revisit_truth(pos, head, cands, radius=5.0)
+    assert [x.tolist() for x in t.true] == [[], [0], [0, 1], []]
+    assert t.opposite.tolist() == [False, True, False, False]
+
+
+def test_precision_recall_and_f1max_by_hand():
+    pr = precision_recall(np.array([0.4, 0.1, np.nan, 0.3, 0.2]), np.array([1, 1, 0, 0, 1], bool), n_positive=4)
+    assert pr["precision"] == pytest.approx([1, 1, 2 / 3, 3 / 4])
+    assert pr["recall"] == pytest.approx([0.25, 0.5, 0.5, 0.75])
+    assert pr["f1max"] == pytest.approx(0.75) and pr["threshold"] == pytest.approx(0.4)
+
+
+def test_scores_count_ranks_and_opposite_queries():
+    scans = _scans([(0, 0, 0), (1, 0, 0), (2, 0, 0), (40, 0, 0)], headings=[0, 0, math.pi, 0])
+    pos, head = np.array([s.position for s in scans]), np.array([s.heading for s in scans])
+    cands = [np.array([], int), np.array([0]), np.array([0, 1, 3]), np.array([0, 1, 2])]
+    truth = revisit_truth(pos, head, cands, radius=5.0)
+    found = [np.array([], int), np.array([0]), np.array([3, 1, 0]), np.array([0, 1, 2])]
+    f = score_revisits(found, np.array([np.nan, 0.1, 0.2, 0.3]), truth, ks=(1, 2))
+    assert f["n_queries"] == 2 and f["recall_at_1"] == 50.0 and f["recall_at_2"] == 100.0
+    assert f["opposite"]["n_queries"] == 1 and f["opposite"]["recall_at_1"] == 0.0
+    # top-1 answers: query 1 right (0.1), query 2 wrong (0.2), query 3 (no revisit) wrong (0.3)
+    assert f["f1max"] == pytest.approx(2 * 1 * 0.5 / 1.5, abs=1e-4)
+
+
+def test_loading_a_dataset_reads_poses_profiles_and_rejects_layouts_it_does_not_know(toy, tmp_path):
+    scans = load_scans(toy)
+    assert len(scans) == 32 + 16 and {s.profile for s in scans} == {"toy64"}
+    back = [s for s in scans if s.run == "run00"][-1]
+    assert back.position[0] == pytest.approx(1.0) and abs(back.heading) == pytest.approx(math.pi)
+    with pytest.raises(DatasetError, match="expected"):
+        load_scans(tmp_path)
+
+
+def test_rotating_a_scan_about_its_sensor_keeps_its_world_points(toy):
+    s = load_scans(toy)[3]
+    rot = rotation_of(RotationSetting.parse("so3"), s.key)
+    turned = rotated_scan(s.read(), rot)
+    pose = s.pose.copy()
+    pose[:3, :3] = s.pose[:3, :3] @ rot.T  # the turned scan's pose
+    world = s.read() @ s.pose[:3, :3].T + s.pose[:3, 3]
+    assert np.allclose(turned @ pose[:3, :3].T + pose[:3, 3], world, atol=1e-4)
+
+
+def test_the_protocol_finds_revisits_within_and_across_runs(toy):
+    data = revisit_data("toy", load_scans(toy), gap=5, radii=(5.0,))
+    assert data.truths[5.0].opposite.sum() >= 10  # run00's way back
+    res = evaluate_revisits([_histogram_method()], data, ["none", "so3"])
+    rows = {r["rotation"]: r["radii"]["5"] for r in res["rows"]}
+    assert set(rows) == {"none", "so3"}
+    for f in rows.values():
+        # fewer than 25 candidates per query: recall@25 sees every candidate, so it is 100
+        assert f["n_queries"] > 30 and f["recall_at_25"] == 100.0
+        assert f["recall_at_1"] <= f["recall_at_5"] <= f["recall_at_25"]
+        assert 0 < f["f1max"] <= 1 and f["opposite"]["n_queries"] >= 10
+
+
+def test_cli_writes_the_report_and_refuses_bad_options(toy, tmp_path, capsys):
+    from training.evaluate_cli import main
+
+    out = tmp_path / "out"
+    assert main(["--protocol", "revisit", "--data", str(toy), "--model", "scancontext", "--rotation", "none",
+                 "--gap", "5", "--out", str(out)]) == 0
+    report = json.loads((out / "revisit.json").read_text())
+    row = report["datasets"][toy.name]["rows"][0]
+    assert row["model"] == "scancontext" and set(row["radii"]) == {"5", "10"}
+    assert (out / "revisit.md").read_text().count("| toy64 | scancontext |") == 2
+    assert (out / f"revisit-pr-{toy.name}.png").stat().st_size > 1000
+    assert main(["--protocol", "revisit", "--data", str(toy), "--radius", "-1", "--out", str(out)]) == 8
+    assert main(["--verify", "--data", str(toy), "--out", str(out)]) == 2
+    assert main(["--protocol", "revisit", "--data", str(tmp_path / "none"), "--out", str(out)]) == 4
+
+
+def test_verified_evaluation_reranks_poses_and_holds_out_a_region(toy, tmp_path):
+    from tests.index.helpers import HistogramEncoder
+    from training.verified_eval import evaluate_verified, split_map
+
+    scans = load_scans(toy)
+    regions = json.loads((toy / "dataset.json").read_text())["test_regions"]
+    map_idx, query_idx = split_map(scans, regions)
+    assert all(scans[i].run == "run00" and abs(scans[i].position[0] - 56) > 6 for i in map_idx)
+    assert all(scans[i].run == "run01" for i in query_idx)
+    res = evaluate_verified(scans, HistogramEncoder(), settings=["none", "yaw:180"], regions=regions, k=3,
+                            max_queries=8, calibrate_map=False, unmapped_radius=10.0, work_dir=tmp_path)
+    for label, s in res["settings"].items():
+        assert s["n_unmapped"] >= 1 and s["n_mapped"] >= 5 and s["unmapped_unknown"] is not None, label
+        assert s["recall_at_1_after"] >= s["recall_at_1_before"] - 1e-9
+        assert s["pose_error"]["n"] >= 5 and s["pose_error"]["median_m"] < 0.2 and s["pose_error"]["median_deg"] < 1
+        assert s["verify_ms_p50"] > 0
+
+
+def test_cli_verify_writes_the_verified_report(toy, tmp_path):
+    from training.evaluate_cli import main
+
+    out = tmp_path / "out"
+    assert main(["--protocol", "revisit", "--data", str(toy), "--model", "scancontext", "--rotation", "none",
+                 "--gap", "5", "--verify", "--verify-k", "2", "--verify-queries", "4", "--no-calibrate",
+                 "--unmapped-radius", "10", "--out", str(out)]) == 0
+    report = json.loads((out / "verified.json").read_text())["datasets"][toy.name]
+    assert report["split"]["map_runs"] == ["run00"] and report["profile"] == "toy64"
+    assert report["settings"]["none"]["n_queries"] == 4 and len(report["queries"]["none"]) == 4
+    assert "| none |" in (out / "verified.md").read_text() and (out / "verified-pr.png").is_file()

@@ -1,0 +1,384 @@
+"""Verified evaluation (issue 12): descriptor top-k re-ranked by registration, on raw scans.
+
+A map is built with ``rpr-index build`` (:func:`index.build.build_index`) from part of the
+scans, queries come from the rest, and each query goes through what ``rpr-index query``
+does: descriptor search for the top ``k`` (default 10), then :func:`index.verification.verify`
+(registration of every candidate, re-ranking, pose, status, confidence).
+
+The split (:func:`split_map`):
+
+- runs sharing one world frame (a simulated town): the map is ``map_runs`` (default the first
+  run) *without* its scans inside the dataset's held-out regions (``dataset.json``
+  ``test_regions``); the queries are the other runs' scans, so those inside the regions, or on
+  streets the map run never drove, come from places the map does not hold;
+- a run alone in its frame (a KITTI sequence, a keyframe folder): the map is its first
+  ``map_fraction`` in time, the queries the rest.
+
+A query is *mapped* when a map scan lies within ``radius`` metres of it and *unmapped* when
+none lies within ``unmapped_radius`` (default 25 m: a scan a few metres beyond ``radius`` still
+overlaps the map and registers to a correct pose, so it is neither); an answer is right when
+the candidate's scan lies within ``radius``. Queries between the two radii count in no
+``matched`` / ``unknown`` figure (reported as ``n_between``). Figures per rotation of the queries (``none``, ``yaw:DEG``,
+``so3``; the map stays as recorded, queries are turned about their sensor and, under SO(3),
+both are prepared with ``gravity="unknown"``):
+
+- recall@1, @k and @25 of the descriptor search, and recall@1 after re-ranking, over mapped queries;
+- the verified pose's error against ground truth (the query's pose composed with the inverse
+  of its rotation), median and 95th percentile in metres and degrees, over queries whose
+  re-ranked top-1 is right; also for the opposite-direction ones (every map scan within
+  ``radius`` faces more than 135 degrees away);
+- ``matched``: precision (right / matched), recall (right and matched / mapped), the share of
+  unmapped queries answered ``unknown``; F1max and the precision-recall curve over the best
+  candidate's inlier count (the confidence is a monotone function of it);
+- verification time per query (all ``k`` candidates, one thread), p50 and p95.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from datasets.errors import DatasetError
+from model.rotation import RotationSetting
+from training.revisit import (
+    OPPOSITE_DEG,
+    Scan,
+    heading_difference_deg,
+    precision_recall,
+    prepare_config_for,
+    rotated_scan,
+    rotation_of,
+)
+
+log = logging.getLogger(__name__)
+
+DEFAULT_K = 10
+DEFAULT_QUERIES = 80
+DEFAULT_MAP_FRACTION = 0.5
+UNMAPPED_RADIUS_M = 25.0
+SEARCH_DEPTH = 25  # descriptor recall@25 is the ceiling re-ranking is measured against
+
+
+def _in_regions(scan: Scan, regions: Sequence[dict]) -> bool:
+    x, y = scan.position[:2]
+    return any(abs(y - r["northing"]) <= r["half_width"] and abs(x - r["easting"]) <= r["half_width"]
+               for r in regions)
+
+
+def split_map(scans: Sequence[Scan], regions: Sequence[dict] | None = None, map_runs: Sequence[str] | None = None,
+              map_fraction: float = DEFAULT_MAP_FRACTION) -> tuple[list[int], list[int]]:
+    """(map scan indices, query scan indices); see the module docstring."""
+    if not 0 < map_fraction < 1:
+        raise DatasetError(f"map fraction must be in (0, 1), found {map_fraction}")
+    map_idx, query_idx = [], []
+    frames: dict[str, list[str]] = {}
+    for s in scans:
+        frames.setdefault(s.frame, [])
+        if s.run not in frames[s.frame]:
+            frames[s.frame].append(s.run)
+    for frame, runs in frames.items():
+        if len(runs) > 1:
+            chosen = [r for r in runs if r in map_runs] if map_runs else sorted(runs)[:1]
+            if not chosen:
+                raise DatasetError(f"none of the map runs {list(map_runs or [])} is among {sorted(runs)}")
+            for i, s in enumerate(scans):
+                if s.frame != frame:
+                    continue
+                if s.run in chosen:
+                    if not _in_regions(s, regions or []):
+                        map_idx.append(i)
+                else:
+                    query_idx.append(i)
+        else:
+            mine = [i for i, s in enumerate(scans) if s.frame == frame]
+            mine.sort(key=lambda i: scans[i].time)
+            cut = max(1, int(round(len(mine) * map_fraction)))
+            map_idx += mine[:cut]
+            query_idx += mine[cut:]
+    if not map_idx or not query_idx:
+        raise DatasetError(f"the split left {len(map_idx)} map scans and {len(query_idx)} queries; expected both")
+    return sorted(map_idx), sorted(query_idx)
+
+
+def write_map_folder(scans: Sequence[Scan], folder: Path) -> Path:
+    """A ``poses.csv`` map folder (the index's plain-folder layout) naming the scans in place."""
+    from index.records import quaternion_from_matrix
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "poses.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["file", "x", "y", "z", "qw", "qx", "qy", "qz", "timestamp", "run"])
+        for s in scans:
+            w.writerow([str(Path(s.path).resolve()), *(f"{v:.6f}" for v in s.position),
+                        *(f"{v:.9f}" for v in quaternion_from_matrix(s.pose[:3, :3])), int(round(s.time * 1e6)), s.run])
+    return folder
+
+
+def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two 4x4 poses."""
+    d = np.linalg.inv(truth) @ estimate
+    angle = math.degrees(math.acos(float(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    return float(np.linalg.norm(d[:3, 3])), angle
+
+
+def _pct(values: Sequence[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 4) if len(values) else None
+
+
+def _errors(rows: list[dict]) -> dict:
+    m = [r["pose_error_m"] for r in rows]
+    d = [r["pose_error_deg"] for r in rows]
+    return {"n": len(rows), "median_m": _pct(m, 50), "p95_m": _pct(m, 95), "median_deg": _pct(d, 50),
+            "p95_deg": _pct(d, 95)}
+
+
+def summarise(per_query: list[dict], k: int) -> dict:
+    """The figures of one rotation setting from the per-query records."""
+    mapped = [q for q in per_query if q["mapped"]]
+    unmapped = [q for q in per_query if q["unmapped"]]
+    judged = mapped + unmapped
+
+    def rate(rows: list[dict], key: str) -> float | None:
+        return round(100.0 * sum(bool(r[key]) for r in rows) / len(rows), 2) if rows else None
+
+    right_after = [q for q in per_query if q["right_after"] and q.get("pose_error_m") is not None]
+    matched = [q for q in judged if q["status"] == "matched"]
+    score = np.array([q["best_inliers"] + q["best_fitness"] if q["best_inliers"] is not None else np.nan
+                      for q in judged])
+    pr = precision_recall(-score, np.array([q["right_after"] for q in judged], bool), len(mapped))
+    times = [q["verify_ms"] for q in per_query]
+    from training.revisit import _thin_curve
+
+    return {
+        "n_queries": len(per_query), "n_mapped": len(mapped), "n_unmapped": len(unmapped),
+        "n_between": len(per_query) - len(judged),
+        "recall_at_1_before": rate(mapped, "right_before_1"),
+        f"recall_at_{k}_before": rate(mapped, "right_before_k"),
+        "recall_at_25_before": rate(mapped, "right_before_25"),
+        "recall_at_1_after": rate(mapped, "right_after"),
+        "pose_error": _errors(right_after),
+        "pose_error_opposite": _errors([q for q in right_after if q["opposite"]]),
+        "pose_error_matched": _errors([q for q in matched if q["right_after"] and q.get("pose_error_m") is not None]),
+        "n_opposite": sum(q["opposite"] for q in mapped),
+        "recall_at_1_after_opposite": rate([q for q in mapped if q["opposite"]], "right_after"),
+        "matched": len(matched),
+        "matched_precision": rate(matched, "right_after"),
+        "matched_recall": rate(mapped, "matched_right"),
+        "unmapped_unknown": rate(unmapped, "unknown"),
+        "unmapped_not_matched": rate(unmapped, "not_matched"),
+        "status_counts": {s: sum(q["status"] == s for q in judged) for s in ("matched", "ambiguous", "unknown")},
+        "f1max": round(pr["f1max"], 4),
+        "f1_inlier_threshold": pr["threshold"] if pr["threshold"] is None else -pr["threshold"],
+        "pr_curve": _thin_curve(pr["precision"], pr["recall"]),
+        "verify_ms_p50": _pct(times, 50), "verify_ms_p95": _pct(times, 95),
+    }
+
+
+def _encode(encoder, clouds: list[np.ndarray | None]) -> np.ndarray:
+    ok = [c for c in clouds if c is not None]
+    out = np.zeros((len(clouds), encoder.spec.dim), np.float32)
+    if ok:
+        out[[i for i, c in enumerate(clouds) if c is not None]] = encoder.encode(np.stack(ok))
+    return out
+
+
+def _prepared(points: np.ndarray, config) -> np.ndarray | None:
+    from model.errors import RprError
+    from model.preprocess import prepare
+
+    try:
+        return prepare(points, config)
+    except RprError:
+        return None
+
+
+def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str] = ("none", "yaw:180", "so3"),
+                      regions: Sequence[dict] | None = None, map_runs: Sequence[str] | None = None,
+                      map_fraction: float = DEFAULT_MAP_FRACTION, k: int = DEFAULT_K, radius: float = 5.0,
+                      unmapped_radius: float = UNMAPPED_RADIUS_M,
+                      max_queries: int | None = DEFAULT_QUERIES, calibrate_map: bool = True,
+                      calibration_queries: int = 100, seed: int = 0, work_dir: str | Path | None = None,
+                      progress: bool = False) -> dict:
+    """Build a map from part of ``scans``, verify the others' top-``k``, and score (see module doc).
+
+    Args:
+        encoder: a ``model.encoder.Encoder`` (or anything :func:`index.build.build_index` takes).
+        regions: held-out squares (``northing``, ``easting``, ``half_width``) left out of the map.
+        max_queries: queries used, evenly spread over the query scans (None: all).
+        calibrate_map: fit the map's confidence on its own revisits (``rpr-index calibrate``);
+            where it has too few, the uncalibrated default stays and the report says so.
+        work_dir: where the map and its index are written (default: a temporary folder).
+
+    Returns:
+        ``{"split", "calibration", "settings": {label: figures}, "queries": {label: [records]}}``.
+    """
+    from index import kinds
+    from index.build import build_index
+    from index.errors import IndexError_
+    from index.store import MapIndex
+    from index.verification import verify
+
+    if len({s.frame for s in scans}) > 1:
+        raise DatasetError(f"the verified evaluation takes one frame at a time, found {len({s.frame for s in scans})} "
+                           "(evaluate each sequence of its own frame separately)")
+    map_idx, query_idx = split_map(scans, regions, map_runs, map_fraction)
+    if max_queries and len(query_idx) > max_queries:
+        pick = np.unique(np.round(np.linspace(0, len(query_idx) - 1, max_queries)).astype(int))
+        query_idx = [query_idx[i] for i in pick]
+    map_scans = [scans[i] for i in map_idx]
+    with tempfile.TemporaryDirectory(dir=work_dir) as tmp_name:
+        tmp = Path(tmp_name)
+        t0 = time.perf_counter()
+        build = build_index(write_map_folder(map_scans, tmp / "map"), tmp / "index", encoder, progress=progress,
+                            prepare_config=prepare_config_for(RotationSetting.parse("none")))
+        build_s = time.perf_counter() - t0
+        calibration: dict = {"calibrated": False}
+        if calibrate_map:
+            from index.calibrate import calibrate
+
+            try:
+                # gap: entries of one run this far apart in order count as revisits of each other
+                calibration = calibrate(tmp / "index", max_queries=calibration_queries, k=k, radius_m=radius,
+                                        progress=progress, seed=seed)
+            except IndexError_ as e:
+                calibration = {"calibrated": False, "reason": str(e)}
+                log.warning("calibration skipped: %s", e)
+        with MapIndex.open(tmp / "index", expected_spec=None) as mi:
+            cal = mi.manifest.get("calibration")
+            records = mi.records()
+            by_path = {str(Path(s.path).resolve()): i for i, s in zip(map_idx, map_scans, strict=True)}
+            scan_of_id = {r.id: by_path[r.source] for r in records}
+            ids = kinds.stored_ids(mi.faiss_index)
+            known = kinds.stored_vectors(mi.faiss_index)
+            row_of = {int(i): r for r, i in enumerate(ids)}
+            map_pos = np.array([scans[scan_of_id[int(i)]].position for i in ids])
+            map_head = np.array([scans[scan_of_id[int(i)]].heading for i in ids])
+            descriptors = {"known": known}
+            out_settings, out_queries = {}, {}
+            for text in settings:
+                setting = RotationSetting.parse(text)
+                config = prepare_config_for(setting)
+                if config.gravity not in descriptors:  # the map's descriptors under this preprocessing
+                    order = [scans[scan_of_id[int(i)]] for i in ids]
+                    descriptors[config.gravity] = _encode(encoder, [_prepared(s.read(), config) for s in order])
+                db = descriptors[config.gravity]
+                rows = []
+                from tqdm import tqdm
+
+                for qi in tqdm(query_idx, desc=f"verifying ({setting.label})", unit="query", disable=not progress,
+                               dynamic_ncols=True, leave=False):
+                    q = scans[qi]
+                    rot = rotation_of(setting, q.key, seed)
+                    points = rotated_scan(q.read(), rot)
+                    undo = np.eye(4)
+                    undo[:3, :3] = rot.T
+                    truth = q.pose @ undo
+                    dist = np.linalg.norm(map_pos - q.position, axis=1)
+                    near = dist <= radius
+                    mapped = bool(near.any())
+                    opposite = mapped and bool((heading_difference_deg(q.heading, map_head[near]) > OPPOSITE_DEG).all())
+                    cloud = _prepared(points, config)
+                    if cloud is None:
+                        order_ids = np.zeros(0, np.int64)
+                    else:
+                        sims = db @ encoder.encode(cloud[None])[0]
+                        order_ids = ids[np.argsort(-sims, kind="stable")[:SEARCH_DEPTH]]
+                    right = [bool(near[row_of[int(c)]]) for c in order_ids]
+                    verdict = verify(mi, points, [int(c) for c in order_ids[:k]], calibration=cal)
+                    best = verdict.candidates[0] if verdict.candidates else None
+                    right_after = best is not None and bool(near[row_of[int(best.id)]])
+                    rec = {"scan": q.key, "mapped": mapped, "unmapped": bool(dist.min() > unmapped_radius),
+                           "nearest_map_m": round(float(dist.min()), 2), "opposite": opposite,
+                           "right_before_1": any(right[:1]), "right_before_k": any(right[:k]),
+                           "right_before_25": any(right[:SEARCH_DEPTH]), "right_after": bool(right_after),
+                           "status": verdict.status, "confidence": round(verdict.confidence, 6),
+                           "unknown": verdict.status == "unknown", "not_matched": verdict.status != "matched",
+                           "matched_right": verdict.status == "matched" and bool(right_after),
+                           "best_inliers": None if best is None else best.inliers,
+                           "best_fitness": None if best is None else round(best.fitness, 4),
+                           "verify_ms": round(verdict.verify_ms, 2), "candidates": len(verdict.candidates)}
+                    if best is not None and best.pose is not None:
+                        rec["pose_error_m"], rec["pose_error_deg"] = (round(v, 4) for v in pose_error(best.pose, truth))
+                    rows.append(rec)
+                out_settings[setting.label] = summarise(rows, k)
+                out_queries[setting.label] = rows
+                s = out_settings[setting.label]
+                log.info("verified %s: R@1 %s -> %s (R@25 %s), pose %s, matched precision %s, unknown %s, %s ms p50",
+                         setting.label, s["recall_at_1_before"], s["recall_at_1_after"], s["recall_at_25_before"],
+                         s["pose_error"], s["matched_precision"], s["unmapped_unknown"], s["verify_ms_p50"])
+    return {
+        "split": {"map_scans": len(map_idx), "query_scans": len(query_idx), "map_runs": sorted({s.run for s in map_scans}),
+                  "held_out_regions": list(regions or []), "map_fraction": map_fraction},
+        "k": k, "radius_m": radius, "unmapped_radius_m": unmapped_radius, "index_build_s": round(build_s, 1), "index_build": {
+            key: build.get(key) for key in ("count", "kind") if key in build},
+        "calibration": calibration.get("calibration", calibration) if isinstance(calibration, dict) else calibration,
+        "calibration_summary": {kk: v for kk, v in calibration.items() if kk != "calibration"},
+        "settings": out_settings,
+        "queries": out_queries,
+    }
+
+
+def markdown(results: dict) -> str:
+    """The verified figures of each source, one row per rotation setting."""
+    lines = ["# Verified evaluation: re-ranking by registration", ""]
+    for name, r in results.get("datasets", {}).items():
+        sp = r["split"]
+        cal = r.get("calibration") or {}
+        lines += [f"## {name}", "",
+                  f"Map: {sp['map_scans']} scans of {', '.join(sp['map_runs'])}"
+                  + (f", {len(sp['held_out_regions'])} regions held out" if sp["held_out_regions"] else "")
+                  + f"; {sp['query_scans']} queries; top-{r['k']} verified; right within {r['radius_m']:g} m, "
+                  f"unmapped beyond {r.get('unmapped_radius_m', 25):g} m; "
+                  f"calibrated: {bool(cal.get('calibrated'))}"
+                  + (f" (threshold {cal.get('threshold'):.3f}, {cal.get('inlier_threshold')} inliers)"
+                     if cal.get("calibrated") else " (default logistic of the inlier count)"), "",
+                  f"| rotation | mapped / unmapped / between | R@1 before | R@{r['k']} before | R@25 before | R@1 after | "
+                  "pose err. median m / deg | p95 m / deg | opposite n, median / p95 m | matched precision | "
+                  "matched recall | unmapped unknown | F1max | verify ms p50 / p95 |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for label, s in r["settings"].items():
+            e, o = s["pose_error"], s["pose_error_opposite"]
+            at_k = s[f"recall_at_{r['k']}_before"]
+            lines.append(
+                f"| {label} | {s['n_mapped']} / {s['n_unmapped']} / {s['n_between']} | {_c(s['recall_at_1_before'])} | "
+                f"{_c(at_k)} | {_c(s['recall_at_25_before'])} | {_c(s['recall_at_1_after'])} | "
+                f"{_c(e['median_m'], 3)} / {_c(e['median_deg'], 2)} | {_c(e['p95_m'], 3)} / {_c(e['p95_deg'], 2)} | "
+                f"{o['n']}, {_c(o['median_m'], 3)} / {_c(o['p95_m'], 3)} | {_c(s['matched_precision'])} | "
+                f"{_c(s['matched_recall'])} | {_c(s['unmapped_unknown'])} | {s['f1max']:.3f} | "
+                f"{_c(s['verify_ms_p50'], 0)} / {_c(s['verify_ms_p95'], 0)} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def _c(v, digits: int = 1) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def plot_pr(results: dict, path: str | Path) -> None:
+    """Precision-recall of ``matched`` over the inlier threshold: a line per source and rotation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    for name, r in results.get("datasets", {}).items():
+        for label, s in r["settings"].items():
+            ax.plot(s["pr_curve"]["recall"], s["pr_curve"]["precision"], label=f"{name} {label} (F1max {s['f1max']:.2f})")
+    ax.set_xlabel("recall (right answers accepted / mapped queries)")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left", fontsize=7)
+    ax.set_title("verified top-1, threshold on inliers")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
