@@ -249,6 +249,10 @@ def print_table(rows: list[dict], title: str) -> None:
           f" ({sum(1 for r in opposite if r['rank'] == 1)} of {len(opposite)} opposite); within the top 25: "
           f"{sum(1 for r in near if r['rank'] is not None)}.")
     posed = [r["pose_error"] for r in done if r["pose_error"] is not None]
+    good = sum(1 for e in posed if e[0] <= 1.0 and e[1] <= 2.0)
+    print(f"verified pose within 1 m and 2 deg of the truth: {good} of {len(done)} scans "
+          f"(also those whose nearest mapped scan is farther than {TRUE_MATCH_M:.0f} m: the pose is "
+          f"the scan's own, not the entry's).")
     statuses = {s: sum(1 for r in done if r["status"] == s) for s in ("matched", "ambiguous", "unknown")}
     print(f"verified: {statuses}; verified pose error median "
           + (f"{np.median([e[0] for e in posed]):.2f} m, {np.median([e[1] for e in posed]):.2f} deg "
