@@ -7,8 +7,8 @@ previous index or, when the kill came after the atomic swap, the complete new on
 mix, never nothing. Later runs resume from what the killed ones saved, and a last run, left
 to finish, gives the new index.
 
-Slow (about two minutes here, most of it ten Python + torch start-ups), so not in the default
-suite: ``pytest -m slow tests/index/test_kill_build.py``.
+In the default suite (issue 13 asks for it in ``make test``): about 30 s on an idle 2-core
+machine, most of it ten Python + torch start-ups.
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import pytest
 
 from index.cli import main as rpr_index
 from index.lock import lock_path_for
@@ -72,7 +70,6 @@ def _map(root: Path, seeds: list[int]) -> Path:
     return write_map(root, seeds)
 
 
-@pytest.mark.slow
 def test_builds_killed_at_random_moments_leave_the_previous_index(tmp_path, capsys):
     old_map = _map(tmp_path / "old_map", [0, 1, 2])
     new_map = _map(tmp_path / "new_map", list(range(10, 26)))
