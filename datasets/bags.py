@@ -486,12 +486,16 @@ class _Ros1Linear:
                 store.register(get_types_from_msg(info["message_definition"].decode(), typ))
                 stores[typ] = store
             try:
-                msg = stores[typ].deserialize_ros1(bytes(raw), typ)
+                msg = self._deserialize(stores[typ], bytes(raw), typ)
             except Exception:
                 self.stats.undecodable += 1
                 continue
             self.stats.read += 1
             yield info["topic"].decode(), t, msg
+
+    @staticmethod
+    def _deserialize(store, raw: bytes, typ: str):
+        return store.deserialize_ros1(raw, typ)
 
 
 class _McapLinear(_Ros1Linear):
@@ -589,23 +593,6 @@ class _McapLinear(_Ros1Linear):
                 if cid in channels:
                     yield channels[cid], log_time, body[22:]
 
-    def messages(self, topics: list[str]):
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-        stores: dict[str, object] = {}
-        wanted = {t.encode() for t in topics}
-        for info, t, raw in self._scan():
-            if info["topic"] not in wanted:
-                continue
-            typ = self._type(info)
-            if typ not in stores:
-                store = get_typestore(Stores.EMPTY)
-                store.register(get_types_from_msg(info["message_definition"].decode(), typ))
-                stores[typ] = store
-            try:
-                msg = stores[typ].deserialize_cdr(bytes(raw), typ)
-            except Exception:
-                self.stats.undecodable += 1
-                continue
-            self.stats.read += 1
-            yield info["topic"].decode(), t, msg
+    @staticmethod
+    def _deserialize(store, raw: bytes, typ: str):
+        return store.deserialize_cdr(raw, typ)  # MCAP carries ROS 2 (CDR) messages

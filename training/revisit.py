@@ -131,32 +131,21 @@ def _dataset_scans(root: Path, meta: dict | None) -> list[Scan]:
     out = []
     runs = sorted(p for p in root.iterdir() if p.is_dir() and (p / SCAN_POSES_CSV).is_file())
     for run_dir in runs:
-        for sensor, scan_dir, poses in sources:
+        for sensor, _scan_dir, poses in sources:
             if sensor is not None and not (run_dir / poses).is_file():
                 continue
             profile = sensor or _profile_of(meta, run_dir.name, "unlabelled")
-            out += _pose_table(root, run_dir, scan_dir, poses, profile, key_prefix=sensor)
+            out += _pose_table(root, run_dir, sensor, profile)
     return out
 
 
-def _pose_table(root: Path, run_dir: Path, scan_dir: str, poses: str, profile: str,
-                key_prefix: str | None) -> list[Scan]:
-    from datasets.tables import number, read_rows
+def _pose_table(root: Path, run_dir: Path, sensor: str | None, profile: str) -> list[Scan]:
+    """A run's scans of ``sensor`` (None: the first) with their 6-DoF poses (datasets.layout)."""
+    from datasets.layout import read_scan_poses
 
-    csv_path = run_dir / poses
-    out = []
-    for line, row in read_rows(csv_path, ("timestamp", "x", "y", "z", "yaw")):
-        ts = number(csv_path, line, row, "timestamp", int)
-        path = run_dir / scan_dir / f"{ts}.bin"
-        if not path.is_file():
-            raise DatasetError(f"{csv_path}:{line}: scan file {path} is missing")
-        vals = {k: number(csv_path, line, row, k) for k in ("x", "y", "z", "yaw")}
-        # attitude of a vehicle on a slope or a handheld sensor: Rz(yaw) Ry(pitch) Rx(roll)
-        extra = {k: number(csv_path, line, row, k) for k in ("pitch", "roll") if row.get(k, "") != ""}
-        key = f"{run_dir.name}/{key_prefix}/{ts}" if key_prefix else f"{run_dir.name}/{ts}"
-        out.append(Scan(key, run_dir.name, ts / 1e6, pose_matrix(vals["x"], vals["y"], vals["z"], vals["yaw"], **extra),
-                        path, "kitti", profile, frame=str(root)))
-    return out
+    return [Scan(f"{run_dir.name}/{sensor}/{sp.timestamp}" if sensor else f"{run_dir.name}/{sp.timestamp}",
+                 run_dir.name, sp.timestamp / 1e6, sp.matrix, sp.path, "kitti", profile, frame=str(root))
+            for sp in read_scan_poses(run_dir, sensor)]
 
 
 def _kitti_scans(seq_dir: Path, meta: dict | None) -> list[Scan]:
