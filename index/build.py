@@ -441,7 +441,8 @@ def _init_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig) -> N
     (work_dir / "state.json").write_text(json.dumps(_work_state(encoder, config), sort_keys=True))
 
 
-def _load_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig) -> dict[str, np.ndarray]:
+def _load_work(work_dir: Path, encoder: EncoderLike,
+               config: PrepareConfig) -> dict[str, tuple[np.ndarray, StoredCloud | None]]:
     """Descriptors saved by an earlier, interrupted run with the same encoder and preprocessing."""
     state_file = work_dir / "state.json"
     if not state_file.is_file():
@@ -479,7 +480,8 @@ def _save_chunk(work_dir: Path, n: int, keys: list[str], descriptors: np.ndarray
         parts = [np.asarray(c.arrays[name]) for c in present]
         arrays[f"cloud.{name}"] = np.concatenate(parts, axis=0)
         arrays[f"count.{name}"] = np.array([len(p) for p in parts], np.int64)
-    np.savez(tmp, keys=np.array(keys), descriptors=descriptors, **arrays)
+    arrays.update(keys=np.array(keys), descriptors=descriptors)
+    np.savez(tmp, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as its flags
     tmp.rename(work_dir / f"chunk-{n:06d}.npz")  # whole chunks only, even if killed mid-write
 
 

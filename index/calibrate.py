@@ -101,11 +101,11 @@ def revisit_trials(mi: MapIndex, *, radius_m: float = 5.0, k: int = 10, max_quer
         cands = [c for c, _ in ranked][:k]
         near = np.linalg.norm(positions - (q.x, q.y, q.z), axis=1) <= radius_m
         has_place = any(allowed(q, records[i]) for i in np.nonzero(near)[0])
-        stored = [(c, mi.cloud(c)) for c in cands]
-        stored = [(c, s) for c, s in stored if s is not None]
-        if not stored:
+        stored = [(c, s) for c, s in ((c, mi.cloud(c)) for c in cands) if s is not None]
+        own = mi.cloud(q.id)
+        if not stored or own is None:  # an entry too sparse to register has no cloud to try
             continue
-        query = RegCloud.from_compact(mi.cloud(q.id).arrays)
+        query = RegCloud.from_compact(own.arrays)
         results = verify_candidates(query, [RegCloud.from_compact(s.arrays) for _, s in stored], cfg)
         best = max(range(len(results)), key=lambda i: (results[i].inliers, results[i].fitness, -i))
         answer = by_id[stored[best][0]]
