@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import base64
 import binascii
-import sqlite3
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from index.errors import IndexCorruptError
-from index.metadata import METADATA_FILE
+from index.metadata import METADATA_FILE, open_read_only
 from index.records import FIELDS, SubmapRecord
 
 MAX_LIMIT = 100_000  # rows in one page; the HTTP routes set smaller limits per format
@@ -88,14 +86,7 @@ class MapBrowser:
 
     def __init__(self, index_dir: Path):
         self.path = Path(index_dir) / METADATA_FILE
-        if not self.path.is_file():
-            raise IndexCorruptError(f"{self.path}: missing, expected the SQLite metadata of the index")
-        uri = f"{self.path.resolve().as_uri()}?mode=ro&immutable=1"
-        try:
-            self._con = sqlite3.connect(uri, uri=True, check_same_thread=False)
-            self._con.execute("SELECT id, run, x, y FROM submaps LIMIT 1").fetchall()
-        except sqlite3.DatabaseError as e:
-            raise IndexCorruptError(f"{self.path}: not a readable metadata database with a 'submaps' table ({e})") from None
+        self._con = open_read_only(self.path, "SELECT id, run, x, y FROM submaps LIMIT 1")
         self._lock = threading.Lock()
 
     def close(self) -> None:

@@ -40,6 +40,24 @@ def write_metadata(path: Path, records: Iterable[SubmapRecord]) -> int:
     return int(count)
 
 
+def open_read_only(path: Path, probe: str) -> sqlite3.Connection:
+    """A read-only connection to an index's metadata, checked with the ``probe`` query.
+
+    Raises:
+        IndexCorruptError: the file is missing or is not a database the probe can read.
+    """
+    if not path.is_file():
+        raise IndexCorruptError(f"{path}: missing, expected the SQLite metadata of the index")
+    # immutable=1: the index directory is never written in place, so skip locking entirely
+    uri = f"{path.resolve().as_uri()}?mode=ro&immutable=1"
+    try:
+        con = sqlite3.connect(uri, uri=True, check_same_thread=False)
+        con.execute(probe).fetchall()
+    except sqlite3.DatabaseError as e:
+        raise IndexCorruptError(f"{path}: not a readable metadata database with a 'submaps' table ({e})") from None
+    return con
+
+
 class MetadataReader:
     """Read-only, thread-safe access to a metadata database.
 
@@ -49,15 +67,7 @@ class MetadataReader:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        if not self.path.is_file():
-            raise IndexCorruptError(f"{self.path}: missing, expected the SQLite metadata of the index")
-        # immutable=1: the index directory is never written in place, so skip locking entirely
-        uri = f"{self.path.resolve().as_uri()}?mode=ro&immutable=1"
-        try:
-            self._con = sqlite3.connect(uri, uri=True, check_same_thread=False)
-            self._con.execute("SELECT id FROM submaps LIMIT 1").fetchall()
-        except sqlite3.DatabaseError as e:
-            raise IndexCorruptError(f"{self.path}: not a readable metadata database with a 'submaps' table ({e})") from None
+        self._con = open_read_only(self.path, "SELECT id FROM submaps LIMIT 1")
         self._lock = threading.Lock()
 
     def close(self) -> None:

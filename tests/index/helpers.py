@@ -89,3 +89,19 @@ def write_submap_map(root: Path, runs: int = 2, per_run: int = 8, seed: int = 0)
                 w.writerow([ts, 100.0 + 10 * i, 50.0 - 3 * r, 0.1 * i])
                 clouds[f"run_{r:02d}/pointcloud_20m/{ts}.bin"] = cloud
     return clouds
+
+
+def write_scan_folder(root: Path, points_per_scan: list[int], seed: int = 0, spacing: float = 10.0) -> Path:
+    """A plain scan folder (``poses.csv`` + KITTI ``.bin`` files ``000000.bin``, ...) of random
+    street-like scans, one per entry of ``points_per_scan``, ``spacing`` metres apart along x."""
+    from model.io import write_kitti
+
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True)
+    rows = ["file,timestamp,x,y,z,yaw"]
+    for i, n in enumerate(points_per_scan):
+        pts = np.c_[rng.uniform(-30, 30, (n, 2)), rng.uniform(-1.5, 8, n)]
+        write_kitti(root / f"{i:06d}.bin", pts, np.zeros(n))
+        rows.append(f"{i:06d}.bin,{1000 + i},{spacing * i},0,0,0")
+    (root / "poses.csv").write_text("\n".join(rows) + "\n")
+    return root

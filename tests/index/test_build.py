@@ -172,22 +172,12 @@ def test_resume_skips_a_chunk_cut_short(tmp_path, small_map):
 
 def test_a_scan_too_sparse_to_encode_is_left_out_not_fatal(tmp_path, encoder):
     """One near-empty keyframe (a narrow sensor facing a wall) must not fail the whole map."""
-    import numpy as np
-
     from index.build import build_index
     from index.store import MapIndex
-    from model.io import write_kitti
+    from tests.index.helpers import write_scan_folder
 
-    rng = np.random.default_rng(0)
-    seq = tmp_path / "scans"
-    seq.mkdir()
-    rows = ["file,timestamp,x,y,z,yaw"]
-    for i in range(4):
-        n = 20 if i == 2 else 20000  # frame 2: 20 points, far below what prepare keeps
-        pts = np.c_[rng.uniform(-30, 30, (n, 2)), rng.uniform(-1.5, 8, n)]
-        write_kitti(seq / f"{i:06d}.bin", pts, np.zeros(n))
-        rows.append(f"{i:06d}.bin,{1000 + i},{10.0 * i},0,0,0")
-    (seq / "poses.csv").write_text("\n".join(rows) + "\n")
+    # frame 2: 20 points, far below what prepare keeps
+    seq = write_scan_folder(tmp_path / "scans", [20000, 20000, 20, 20000])
     summary = build_index(seq, tmp_path / "idx", encoder, progress=False, workers=0)
     assert summary["count"] == 3 and summary["too_sparse"] == ["000002.bin"]
     with MapIndex.open(tmp_path / "idx", expected_spec=None, verify=False) as idx:

@@ -118,21 +118,11 @@ def test_build_takes_a_sensor_profile_and_keeps_it_for_queries(tmp_path, capsys)
     """--sensor sets the preprocessing; a bad name is a config error (exit 8) naming the known ones."""
     import json
 
-    import numpy as np
-
     from index.cli import main
-    from model.io import write_kitti
     from model.sensors import prepare_config
+    from tests.index.helpers import write_scan_folder
 
-    rng = np.random.default_rng(1)
-    scans = tmp_path / "scans"
-    scans.mkdir()
-    rows = ["file,timestamp,x,y,z,yaw"]
-    for i in range(2):
-        pts = np.c_[rng.uniform(-30, 30, (20000, 2)), rng.uniform(-1.5, 8, 20000)]
-        write_kitti(scans / f"{i}.bin", pts)
-        rows.append(f"{i}.bin,{i},{5.0 * i},0,0,0")
-    (scans / "poses.csv").write_text("\n".join(rows) + "\n")
+    scans = write_scan_folder(tmp_path / "scans", [20000, 20000], seed=1, spacing=5.0)
     assert main(["build", str(scans), "--out", str(tmp_path / "bad"), "--sensor", "hdl65", "--no-progress"]) == 8
     assert "vlp16" in capsys.readouterr().err
     assert main(["build", str(scans), "--out", str(tmp_path / "idx"), "--sensor", "os0-64:handheld",
