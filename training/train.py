@@ -36,6 +36,7 @@ from datasets.errors import DatasetError
 from model.encoder import Encoder, load_checkpoint, save_checkpoint, state_digest
 from model.errors import ConfigError
 from model.network import NetworkConfig, RPRNet
+from training.scanset import ScanSet, ScanTrainingSet, scan_recall
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,9 @@ class DataConfig:
     dir: str = ""  # a dataset folder with training sets (`rpr-data sets DIR` writes DIR/sets/)
     sets: str = "training"  # which set file: training (ours), training_baseline or training_refined
     val_dir: str = ""  # held-out dataset for validation recall; empty: data.dir's test sets
+    kind: str = "submaps"  # "submaps" (benchmark sets) or "scans" (a scan set: `rpr-train scanset`)
+    pos_radius: float = 3.0  # scans: positives within this many metres, at any heading
+    neg_radius: float = 20.0  # scans: negatives beyond this
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,8 @@ class OptimConfig:
     seed: int = 0
     workers: int = 0
     max_wall_minutes: float = 0.0  # stop (with a checkpoint) once training has run this long; 0: no limit
+    init_weights: str = ""  # start from these weights (fine-tuning) instead of a seeded initialisation
+    threads: int = 0  # torch intra-op threads (0: torch's default); 1 is faster on a shared machine
 
 
 @dataclass(frozen=True)
@@ -142,6 +148,9 @@ def _check_values(cfg: TrainConfig) -> None:
         (0 < o.lr_gamma <= 1, "optim.lr_gamma", "in (0, 1]", o.lr_gamma),
         (o.val_every >= 0, "optim.val_every", ">= 0", o.val_every),
         (o.workers >= 0, "optim.workers", ">= 0", o.workers),
+        (o.threads >= 0, "optim.threads", ">= 0", o.threads),
+        (d.kind in ("submaps", "scans"), "data.kind", "'submaps' or 'scans'", d.kind),
+        (0 < d.pos_radius < d.neg_radius, "data.pos_radius", "positive and below data.neg_radius", d.pos_radius),
         (0 <= a.removal_max < 1, "augment.removal_max", "in [0, 1)", a.removal_max),
         (0 <= a.erase_probability <= 1, "augment.erase_probability", "in [0, 1]", a.erase_probability),
     ]
@@ -150,6 +159,8 @@ def _check_values(cfg: TrainConfig) -> None:
             raise ConfigError(f"{key}: expected {expected}, found {found!r}")
     if not d.dir:
         raise ConfigError("data.dir: a dataset folder is required")
+    if o.init_weights and not Path(o.init_weights).is_file():
+        raise ConfigError(f"optim.init_weights: {o.init_weights} is not a file")
 
 
 def load_config(path: str | Path, overrides: dict | None = None) -> TrainConfig:
@@ -197,8 +208,10 @@ class TrainingSet:
         return len(self.paths)
 
 
-def training_set(cfg: DataConfig) -> TrainingSet:
-    """The training tuples of ``cfg.dir`` (positives within 10 m, negatives beyond 50 m).
+def training_set(cfg: DataConfig) -> TrainingSet | ScanTrainingSet:
+    """The training tuples of ``cfg.dir``: benchmark submaps (positives within 10 m, negatives
+    beyond 50 m, from ``rpr-data sets``) or, with ``kind: scans``, a scan set's scans (positives
+    within ``pos_radius``, negatives beyond ``neg_radius``).
 
     Raises:
         ConfigError: the folder or its training sets are missing (named with the fix).
@@ -209,6 +222,8 @@ def training_set(cfg: DataConfig) -> TrainingSet:
     root = Path(cfg.dir)
     if not root.is_dir():
         raise ConfigError(f"data.dir: {root} is not a folder")
+    if cfg.kind == "scans":
+        return ScanTrainingSet.open(root, cfg.pos_radius, cfg.neg_radius)
     path = root / "sets" / f"{cfg.sets}.json"
     if not path.is_file():
         raise ConfigError(f"data.dir: {root} has no training sets ({path} is missing); "
@@ -378,6 +393,16 @@ def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, .
     return out
 
 
+def validate_scans(model: torch.nn.Module, val_dir: str | Path) -> dict:
+    """Revisit recall@1 within 5 m on a held-out scan set, as taken (``none``) and rotated with
+    gravity unknown (``so3``, where the set has that variant); ``score`` is their mean."""
+    out = {"none": scan_recall(model, val_dir, variant=0)}
+    if ScanSet.open(val_dir).variants > 1:
+        out["so3"] = scan_recall(model, val_dir, variant=1)
+    out["score"] = float(np.mean([v["recall_at_1"] for v in out.values()]))
+    return out
+
+
 def build_model(cfg: TrainConfig) -> torch.nn.Module:
     """The network ``cfg.model`` names, initialised from torch's current random state."""
     if cfg.model == "rprnet":
@@ -466,8 +491,12 @@ class Trainer:
             if ddp.rank == 0:
                 Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
             ts = training_set(cfg.data)
+            if cfg.optim.threads:
+                torch.set_num_threads(cfg.optim.threads)
             torch.manual_seed(cfg.optim.seed)
             model = build_model(cfg)
+            if cfg.optim.init_weights:
+                model.load_state_dict(load_checkpoint(cfg.optim.init_weights)["state_dict"])
         except BaseException:
             ddp.close()
             raise
@@ -486,7 +515,10 @@ class Trainer:
             epoch, bs = key
             rng = np.random.default_rng([self.cfg.optim.seed, epoch])
             n = self.cfg.optim.batches_per_epoch or max(1, len(self.ts) // bs)
-            self._batches = (key, pair_batches(self.ts, bs, n, rng))
+            if isinstance(self.ts, ScanTrainingSet):
+                self._batches = (key, self.ts.batches(bs, n, rng))
+            else:
+                self._batches = (key, pair_batches(self.ts, bs, n, rng))
         return self._batches[1]
 
     def _batch_order(self) -> dict:
@@ -507,9 +539,14 @@ class Trainer:
         cfg, s = self.cfg, self.state
         aug_rng = np.random.default_rng([cfg.optim.seed, s["epoch"], s["epoch_step"], self.ddp.rank])
         local = _share(batch, self.ddp)
-        clouds = np.stack([augment(c, aug_rng, cfg.augment) for c in _load_clouds([self.ts.paths[i] for i in local])])
+        a = cfg.augment
+        if isinstance(self.ts, ScanTrainingSet):  # prepared clouds and neighbourhoods come cached
+            clouds, geometry = self.ts.inputs(local, aug_rng, a.jitter_sigma, a.jitter_clip, a.translation)
+        else:
+            clouds = np.stack([augment(c, aug_rng, a) for c in _load_clouds([self.ts.paths[i] for i in local])])
+            geometry = None
         if isinstance(self.model, RPRNet):
-            desc = self.net(torch.from_numpy(clouds), self.model.geometry(clouds))
+            desc = self.net(torch.from_numpy(clouds), geometry if geometry is not None else self.model.geometry(clouds))
         else:
             desc = self.net(torch.from_numpy(clouds).float())
         pos, neg = batch_masks(self.ts, local)
@@ -594,8 +631,12 @@ class Trainer:
                   "lr": self.scheduler.get_last_lr()[0], "wall_s": round(s["wall_s"], 1)}
         o = self.cfg.optim
         if self.ddp.rank == 0 and o.val_every and (epoch + 1) % o.val_every == 0:
-            record["val"] = validate(self.model, self.cfg.data.val_dir or self.cfg.data.dir)
-            score = record["val"]["none"]["recall_at_1pct"]
+            if self.cfg.data.kind == "scans":
+                record["val"] = validate_scans(self.model, self.cfg.data.val_dir or self.cfg.data.dir)
+                score = record["val"]["score"]
+            else:
+                record["val"] = validate(self.model, self.cfg.data.val_dir or self.cfg.data.dir)
+                score = record["val"]["none"]["recall_at_1pct"]
             if score > s["best"]:
                 s["best"] = score
                 self.save_checkpoint("best.pt", {"val": record["val"]})
