@@ -172,11 +172,25 @@ def spread(items: list, limit: int) -> list:
     return [items[int(i)] for i in np.linspace(0, len(items) - 1, limit).round()]
 
 
-def raw_scan_queries(dataset: Path, run: str, limit: int) -> list[Query]:
-    """The run's raw single scans (KITTI format, sensor frame, need preprocessing)."""
+def raw_scan_queries(dataset: Path, run: str, limit: int, mapped: np.ndarray | None = None) -> list[Query]:
+    """The run's raw single scans (KITTI format, sensor frame, need preprocessing), spread along it.
+
+    With ``mapped`` ((M, 2) east, north of the map's entries), the scans that pass within
+    ``TRUE_MATCH_M`` of a mapped one come first (spread along the route; recall at 5 m is defined
+    for them only, as in the revisit protocol), and the rest fill up to ``limit``.
+    """
     from datasets.layout import read_scan_poses
 
-    return [Query(str(p.timestamp), p.path, p.matrix) for p in spread(read_scan_poses(dataset / run), limit)]
+    poses = read_scan_poses(dataset / run)
+    if mapped is not None and len(mapped):
+        near = [p for p in poses
+                if np.hypot(mapped[:, 0] - p.matrix[0, 3], mapped[:, 1] - p.matrix[1, 3]).min() <= TRUE_MATCH_M]
+        chosen = spread(near, limit)
+        taken = {id(p) for p in chosen}
+        poses = chosen + spread([p for p in poses if id(p) not in taken], limit - len(chosen))
+    else:
+        poses = spread(poses, limit)
+    return [Query(str(p.timestamp), p.path, p.matrix) for p in poses]
 
 
 def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -265,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("demo"), help="work folder (default ./demo)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--queries", type=int, default=QUERY_COUNT,
-                   help=f"raw scans to send, spread along the query run (default {QUERY_COUNT})")
+                   help=f"raw scans to send, spread along the query run, those passing a mapped place first "
+                        f"(default {QUERY_COUNT})")
     p.add_argument("--rebuild", action="store_true", help="simulate the town again")
     args = p.parse_args(argv)
 
@@ -284,7 +299,12 @@ def main(argv: list[str] | None = None) -> int:
         weights = ready.get("weights_source") or ready.get("weights_digest", "")[:12]
         print(f"ready: index {ready['index_id']}, weights {weights} "
               f"({ready['weights_digest'][:12]}); querying run {query_run}, not in the map", flush=True)
-        print_table(run_queries(url, raw_scan_queries(dataset, query_run, args.queries), index_dir),
+        from index.store import MapIndex
+
+        with MapIndex.open(index_dir, expected_spec=None) as idx:
+            mapped = np.array([[r.x, r.y] for r in idx.records()])
+        queries = raw_scan_queries(dataset, query_run, args.queries, mapped)
+        print_table(run_queries(url, queries, index_dir),
                     f"Raw single scans of run {query_run} (KITTI format, as the sensor gives them):")
         print(f"\nweights: {weights} (digest {ready['weights_digest'][:12]})")
         if str(weights).startswith("seeded-init"):

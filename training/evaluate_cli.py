@@ -168,6 +168,7 @@ def run_revisit(args: argparse.Namespace) -> dict:
         raise ConfigError("expected --data DIR or --kitti ROOT (scans with poses), found neither")
     progress = args.verbose or sys.stderr.isatty()
     methods = [build_method(m, _weights_for(args, m, models), args.tag) for m in models]
+    methods += [build_method("rprnet", w, Path(w).stem) for w in args.extra_weights]
     out: dict = {"protocol": {"name": "revisit", "gap_s": args.gap, "radii_m": radii, "modes": modes,
                               "rotations": rotations, "seed": args.seed, "max_scans_per_run": args.max_scans},
                  "models": {m.name: m.info for m in methods}, "datasets": {}}
@@ -258,6 +259,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None,
                    help="RPR-Net checkpoint, or 'seeded' for the untrained network (default: packaged weights, else seeded init); "
                         "PointNetVLAD's when it is the only learned model")
+    p.add_argument("--extra-weights", action="append", default=[], metavar="CHECKPOINT",
+                   help="revisit protocol: also evaluate RPR-Net with these weights in the same run, as "
+                        "rprnet-<file stem> (repeatable), e.g. new weights beside the packaged ones")
     p.add_argument("--baseline-weights", default=None, help="PointNetVLAD checkpoint (default: the packaged one trained on the simulated town)")
     p.add_argument("--rotation", action="append", default=None,
                    help="none, yaw:DEG, so3 or sweep; repeat or comma-separate "

@@ -131,6 +131,20 @@ def test_demo_queries_find_rotated_places_and_rank_them(serve, index_dirs, tmp_p
     assert rows[2] == {"scan": "bad", "error": "scan_format"}
 
 
+def test_demo_queries_that_pass_a_mapped_place_come_first(small_town):
+    from datasets.layout import read_scan_poses
+    from service.demo import TRUE_MATCH_M, raw_scan_queries
+
+    run = sorted(p.name for p in small_town.iterdir() if (p / "scan_poses.csv").is_file())[-1]
+    poses = read_scan_poses(small_town / run)
+    mapped = np.array([[poses[-1].x, poses[-1].y]])  # a map that holds only the run's last place
+    queries = raw_scan_queries(small_town, run, 3, mapped)
+    assert len(queries) == 3 and len({q.label for q in queries}) == 3
+    assert queries[0].label == str(poses[-1].timestamp)  # the one near a mapped place first
+    near = [q for q in queries if np.hypot(q.east - mapped[0, 0], q.north - mapped[0, 1]) <= TRUE_MATCH_M]
+    assert near and queries[:len(near)] == near
+
+
 def test_demo_queries_are_raw_scans_spread_along_a_simulated_run(small_town):
     from datasets.layout import read_scan_poses
     from service.demo import raw_scan_queries
