@@ -230,7 +230,7 @@ def build_scanset(sources: Sequence[str | Path], out: str | Path, *, variants: i
                 valid[i, v] = True
             bar.update(1)
     bar.close()
-    keep = valid.any(axis=1)
+    keep: np.ndarray = np.asarray(valid.any(axis=1))
     if not keep.any():
         raise DatasetError(f"none of the {n} scans could be prepared (first: {refused[:1]})")
     if refused:
@@ -240,7 +240,8 @@ def build_scanset(sources: Sequence[str | Path], out: str | Path, *, variants: i
             "refused": len(refused), "refused_first": refused[:5], "dropped": int((~keep).sum()),
             "scans": [t for t, ok in zip(table, keep, strict=True) if ok]}
     with atomic_dir(out, overwrite=overwrite) as staged:
-        for name, arr in zip(ARRAYS, (clouds, seeds, to_cloud, to_seeds, valid), strict=True):
+        arrays: tuple[np.ndarray, ...] = (clouds, seeds, to_cloud, to_seeds, valid)
+        for name, arr in zip(ARRAYS, arrays, strict=True):
             np.save(staged / f"{name}.npy", arr[keep])
         (staged / "scanset.json").write_text(json.dumps(meta, indent=1))
     summary = {"scans": int(keep.sum()), "variants": variants, "refused": len(refused),

@@ -284,7 +284,7 @@ def pair_batches(ts: TrainingSet, batch_size: int, n_batches: int, rng: np.rando
     return batches
 
 
-def batch_masks(ts: TrainingSet, batch: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+def batch_masks(ts: TrainingSet | ScanTrainingSet, batch: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, B) boolean masks of positives and negatives among a batch's members."""
     b = len(batch)
     pos = torch.zeros(b, b, dtype=torch.bool)
@@ -396,7 +396,7 @@ def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, .
 def validate_scans(model: torch.nn.Module, val_dir: str | Path) -> dict:
     """Revisit recall@1 within 5 m on a held-out scan set, as taken (``none``) and rotated with
     gravity unknown (``so3``, where the set has that variant); ``score`` is their mean."""
-    out = {"none": scan_recall(model, val_dir, variant=0)}
+    out: dict = {"none": scan_recall(model, val_dir, variant=0)}
     if ScanSet.open(val_dir).variants > 1:
         out["so3"] = scan_recall(model, val_dir, variant=1)
     out["score"] = float(np.mean([v["recall_at_1"] for v in out.values()]))
@@ -454,7 +454,7 @@ class Trainer:
             fake one.
     """
 
-    def __init__(self, cfg: TrainConfig, model: torch.nn.Module, ts: TrainingSet, *,
+    def __init__(self, cfg: TrainConfig, model: torch.nn.Module, ts: TrainingSet | ScanTrainingSet, *,
                  ddp: _Distributed | None = None, progress: bool = False,
                  clock: Callable[[], float] = time.perf_counter):
         self.cfg = cfg
