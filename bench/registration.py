@@ -179,18 +179,22 @@ def main() -> None:
     # Issue 12's scenario: query features once + 10 stored candidates (9 from the query's own
     # sequence, one from another), the query turned 180 degrees. Wall time and process CPU time
     # (all threads) side by side: on a shared machine the CPU time is the steadier figure.
+    # The early exit is opt-in (it gives up re-ranking the rest of the list): shown for its time.
     scenarios = {
         "all refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=None), 1),
-        "default (top 3 refined), 1 thread": (cfg, 1),
-        "default (top 3 refined), 2 threads": (cfg, 2),
-        "fast variant, 2 threads": (dataclasses.replace(variants["fast: 40 m, 500 kp, PLANE_ICP"],
-                                                        fine_candidates=3), 2),
+        "top 3 refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=3), 1),
+        "default (top 1 refined), 1 thread": (cfg, 1),
+        "default (top 1 refined), 2 threads": (cfg, 2),
+        "early exit at 40 inliers, 1 thread": (dataclasses.replace(cfg, early_exit_inliers=40), 1),
+        "fast variant, 2 threads": (variants["fast: 40 m, 500 kp, PLANE_ICP"], 2),
     }
     print("\n| verify 10 candidates | wall ms p50 / p90 | CPU ms p50 | query features ms | "
-          "best candidate's pose ok | target 40 ms p50 |\n|---|---|---|---|---|---|")
+          "global / fine / score ms (per-candidate sums; threads overlap them) | best candidate's pose ok | target 40 ms p50 |"
+          "\n|---|---|---|---|---|---|---|")
     for name, (vcfg, workers) in scenarios.items():
         compact = {k: prepare(v, vcfg).to_compact() for k, v in raw.items()}
         per_query, cpu, feat_q, ok = [], [], [], 0
+        sums: dict[str, list[float]] = {"global": [], "fine": [], "score": []}
         for i, s in enumerate(SEQS):
             other = SEQS[(i + 1) % len(SEQS)]
             keys = [(s, f) for f in range(1, 10)] + [(other, 0)]
@@ -206,6 +210,8 @@ def main() -> None:
             per_query.append(float(np.median(ts)))
             cpu.append(float(np.median(cs)))
             feat_q.append(res[0].stages_ms["features"])
+            for k in sums:
+                sums[k].append(sum(r.stages_ms[k] for r in res))
             best = max(range(len(res)), key=lambda j: (res[j].inliers, res[j].fitness))
             bs, bf = keys[best]
             # transform: query (turned) points -> candidate frame
@@ -214,6 +220,7 @@ def main() -> None:
             ok += rot < 1.0 and trans < 0.2
         p50 = float(np.median(per_query))
         print(f"| {name} | {stats(per_query)} | {np.median(cpu):.1f} | {np.median(feat_q):.1f} | "
+              f"{' / '.join(f'{np.median(v):.1f}' for v in sums.values())} | "
               f"{ok}/{len(SEQS)} | {'met' if p50 <= 40 else 'NOT met'} |")
         results[f"verify10_ms/{name}"] = {
             "p50": p50, "p90": float(np.percentile(per_query, 90)), "cpu_p50": float(np.median(cpu)),

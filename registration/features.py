@@ -115,8 +115,10 @@ def check_points(xyz: np.ndarray, what: str = "cloud", min_points: int = _MIN_PO
     if not np.issubdtype(arr.dtype, np.number):
         raise RegistrationInputError(f"{what}: expected numeric coordinates, got dtype {arr.dtype}")
     arr = np.ascontiguousarray(arr[:, :3], dtype=np.float64)
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
+    # One flat pass first: the per-row reduction (all(axis=1) over rows of 3) costs ~4 ms on a
+    # 120k-point scan and is only needed to count the bad rows for the message.
+    if not np.isfinite(arr).all():
+        bad = ~np.isfinite(arr).all(axis=1)
         raise RegistrationInputError(
             f"{what}: {int(bad.sum())} of {len(arr)} points have NaN or infinite coordinates"
         )
@@ -127,12 +129,19 @@ def check_points(xyz: np.ndarray, what: str = "cloud", min_points: int = _MIN_PO
     return arr
 
 
-def voxel_downsample(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    """Mean of the points in each occupied voxel (small_gicp's C++ grid: 2x numpy's speed).
+def voxel_downsample(xyz: np.ndarray, voxel: float, *, reference: bool = False) -> np.ndarray:
+    """Mean of the points in each occupied voxel, in small_gicp's voxel order.
 
-    The order is small_gicp's and deterministic for a given input (checked in the tests).
+    small_gicp's grid (``reference=True``) was 2x numpy's speed; the same keys computed by a
+    compiled loop, numpy's radix argsort and a compiled pass over the runs are ~2.5x faster
+    again (8 -> 3 ms for a KITTI scan) and give the same points in the same order (tested),
+    so clouds stored by either registration path agree.
     """
-    return np.ascontiguousarray(small_gicp.voxelgrid_sampling(xyz, voxel).points()[:, :3])
+    if reference:
+        return np.ascontiguousarray(small_gicp.voxelgrid_sampling(xyz, voxel).points()[:, :3])
+    pts = np.ascontiguousarray(xyz, dtype=np.float64)
+    keys = kernels.voxel_keys(pts, 1.0 / float(voxel))
+    return kernels.voxel_means(pts, keys, np.argsort(keys, kind="stable"))
 
 
 def estimate_normals(
@@ -144,7 +153,10 @@ def estimate_normals(
     The neighbourhoods come from the unordered pair list the FPFH needs anyway (pairs farther
     than ``radius`` are dropped), so no second neighbour search is made; the covariances are
     accumulated over the pairs (compiled, :func:`kernels.neighbour_moments`; ``reference=True``
-    takes the numpy bincount form it is tested against), in coordinates relative to each point.
+    takes the numpy bincount form it is tested against), in coordinates relative to each point,
+    and decomposed by :func:`kernels.moments_eigh` (the reference: ``np.linalg.eigh``; the two
+    agree except for the normal of a point whose two smallest eigenvalues nearly tie, which the
+    data do not define).
 
     Args:
         points: (N, 3) float64.
@@ -160,15 +172,16 @@ def estimate_normals(
     n = len(points)
     if reference:
         cnt, mean, m2 = _moments_numpy(points, pairs, radius)
+        cov = np.empty((n, 3, 3))
+        for k, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+            m = m2[:, k] - mean[:, a] * mean[:, b]
+            cov[:, a, b] = m
+            cov[:, b, a] = m
+        evals, evecs = np.linalg.eigh(cov)
+        normals = np.ascontiguousarray(evecs[:, :, 0])
     else:
         cnt, mean, m2 = kernels.neighbour_moments(points, pairs, float(radius))
-    cov = np.empty((n, 3, 3))
-    for k, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
-        m = m2[:, k] - mean[:, a] * mean[:, b]
-        cov[:, a, b] = m
-        cov[:, b, a] = m
-    evals, evecs = np.linalg.eigh(cov)
-    normals = np.ascontiguousarray(evecs[:, :, 0])
+        evals, normals = kernels.moments_eigh(mean, m2)
     # A lone point or a pair has no plane: its eigenvectors are arbitrary, so rotating the cloud
     # would change them. Give it the direction to the sensor instead, which rotates with it.
     degenerate = (cnt < 3) | (evals[:, 1] <= 1e-9 * np.maximum(evals[:, 2], 1e-300))
@@ -349,14 +362,12 @@ def prepare_for_registration(
     pts = check_points(xyz, "cloud")
     if not voxel > 0:
         raise RegistrationInputError(f"voxel must be positive, got {voxel}")
-    r2 = np.einsum("ij,ij->i", pts, pts)
-    keep = r2 >= min_range * min_range
-    if max_range is not None:
-        keep &= r2 <= max_range * max_range
-    pts = pts[keep]
+    pts = kernels.crop_range(
+        pts, min_range * min_range, np.inf if max_range is None else max_range * max_range
+    )
     if len(pts) < _MIN_POINTS:
         raise RegistrationInputError(
-            f"cloud: {int(keep.sum())} points within {min_range}-{max_range} m of the origin, "
+            f"cloud: {len(pts)} points within {min_range}-{max_range} m of the origin, "
             f"registration needs at least {_MIN_POINTS}"
         )
     down = voxel_downsample(pts, voxel)

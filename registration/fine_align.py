@@ -32,7 +32,7 @@ class FineResult:
 
 def _gicp_cloud(cloud: RegCloud, k: int) -> tuple[small_gicp.PointCloud, small_gicp.KdTree]:
     """The cloud's small_gicp PointCloud (with covariances and normals) and k-d tree, cached."""
-    key = ("gicp", k)
+    key = f"gicp:{k}"
     hit = cloud._cache.get(key)
     if hit is None:
         pc = small_gicp.PointCloud(np.asarray(cloud.points, dtype=np.float64))

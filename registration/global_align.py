@@ -3,8 +3,9 @@
 No initial guess is used, so the result does not depend on the relative rotation of the two
 clouds (any yaw, any tilt). Steps:
 
-1. Mutual nearest neighbours in FPFH space (one dense distance matrix: with ~1000 keypoints a
-   side a BLAS product beats a 33-d k-d tree here).
+1. Mutual nearest neighbours in FPFH space (one BLAS product for the cross terms and one
+   compiled pass for both directions' minima: with ~1000 keypoints a side this beats a 33-d
+   k-d tree here).
 2. Pairwise length consistency: two true correspondences keep their distance under a rigid
    motion. The binary compatibility matrix, squared (SC^2, Chen et al., CVPR 2022), ranks the
    correspondences by how many others agree with them *and* with each other, which is far more
@@ -46,14 +47,39 @@ class GlobalResult:
 
 
 def mutual_matches(
-    fa: np.ndarray, fb: np.ndarray, max_matches: int
+    fa: np.ndarray, fb: np.ndarray, max_matches: int, *, reference: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours between two descriptor sets (squared L2).
+
+    One BLAS product gives the cross terms; the compiled :func:`kernels.mutual_nn` then finds
+    the nearest neighbours both ways and each row's second nearest in one pass, instead of the
+    dense distance matrix, two ``argmin`` passes and a row copy of the numpy form
+    (``reference=True``; the two are tested to give the same matches in the same order).
 
     Returns:
         (ia, ib): index arrays of equal length, the ``max_matches`` with the best ratio of
         nearest to second-nearest distance (Lowe's test as a ranking, not a cut-off) first.
     """
+    if reference:
+        return _mutual_matches_numpy(fa, fb, max_matches)
+    fa = np.asarray(fa, dtype=np.float32)
+    fb = np.asarray(fb, dtype=np.float32)
+    na = (fa * fa).sum(1)
+    nb = (fb * fb).sum(1)
+    ab, best, second, ba = kernels.mutual_nn(fa @ fb.T, na, nb)
+    ia = np.nonzero(ba[ab] == np.arange(len(fa)))[0]
+    ib = ab[ia]
+    if len(ia) > max_matches:
+        ratio = np.maximum(best[ia], 0) / np.maximum(second[ia], 1e-12)
+        order = np.argsort(ratio, kind="stable")[:max_matches]
+        ia, ib = ia[order], ib[order]
+    return ia, ib
+
+
+def _mutual_matches_numpy(
+    fa: np.ndarray, fb: np.ndarray, max_matches: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy reference of :func:`mutual_matches`: the dense float32 distance matrix."""
     fa = np.asarray(fa, dtype=np.float32)
     fb = np.asarray(fb, dtype=np.float32)
     d = (fa * fa).sum(1)[:, None] + (fb * fb).sum(1)[None, :] - 2.0 * (fa @ fb.T)
@@ -75,9 +101,35 @@ def mutual_matches(
 def kabsch(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
     """Least-squares rigid transforms for batches: src, tgt (..., n, 3), weights (..., n).
 
+    Batched ``matmul`` rather than ``einsum`` (whose generic loops cost ~3x on these small
+    shapes); :func:`_kabsch_einsum` is the reference it is tested against.
+
     Returns:
         (..., 4, 4) float64 transforms with ``tgt ~ R @ src + t``; reflections are excluded.
     """
+    src = np.asarray(src, dtype=np.float64)
+    tgt = np.asarray(tgt, dtype=np.float64)
+    if w is None:
+        w = np.ones(src.shape[:-1])
+    w = w / np.maximum(w.sum(-1, keepdims=True), 1e-12)
+    wc = w[..., None, :]  # (..., 1, n)
+    cs = (wc @ src)[..., 0, :]
+    ct = (wc @ tgt)[..., 0, :]
+    h = np.swapaxes((src - cs[..., None, :]) * w[..., :, None], -1, -2) @ (tgt - ct[..., None, :])
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(u @ vt))
+    v = np.swapaxes(vt, -1, -2).copy()
+    v[..., :, 2] *= d[..., None]  # V diag(1, 1, d)
+    r = v @ np.swapaxes(u, -1, -2)
+    out = np.zeros(h.shape[:-2] + (4, 4))
+    out[..., :3, :3] = r
+    out[..., :3, 3] = ct - (r @ cs[..., :, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _kabsch_einsum(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """The einsum reference of :func:`kabsch` (tests hold them equal to 1e-9)."""
     if w is None:
         w = np.ones(src.shape[:-1])
     w = w / np.maximum(w.sum(-1, keepdims=True), 1e-12)
@@ -126,6 +178,7 @@ def estimate(
     consensus: int = 24,
     ransac_samples: int = 400,
     seed: int = 0,
+    reference: bool = False,
 ) -> GlobalResult:
     """Estimate the source -> target rigid transform from keypoints and their descriptors.
 
@@ -141,6 +194,9 @@ def estimate(
         consensus: size of a seed's consensus set.
         ransac_samples: random 3-point samples drawn (the compatible ones are fitted).
         seed: seed of the random samples.
+        reference: fit and score the hypotheses in batched numpy instead of one compiled
+            call (:func:`kernels.consensus_search`, ~5x faster on ~150 small fits); the
+            two are tested to agree (same inliers, transforms to 1e-9).
 
     Returns:
         A :class:`GlobalResult`; with fewer than 3 correspondences it is the identity with 0
@@ -157,7 +213,6 @@ def estimate(
     sc2 = compat * (compat @ compat)  # common compatible neighbours of each compatible pair
     score = sc2.sum(1)
 
-    hyps = []
     # Consensus sets of the best seeds (stable sort: ties keep correspondence order).
     k = min(consensus, m)
     seeds = np.argsort(-score, kind="stable")[: min(n_seeds, m)]
@@ -166,10 +221,10 @@ def estimate(
     wts = np.take_along_axis(sc2[seeds], nbrs, 1)
     wts = np.concatenate([np.full((len(seeds), 1), wts.max(initial=1.0)), wts], axis=1)
     wts = np.maximum(wts, 1e-6)  # a set may hold incompatible fill-ins; weight them ~0
-    hyps.append(kabsch(s[sets], t[sets], wts))
 
     # RANSAC on compatible triples: cheap insurance where SC^2 ranks a repetitive structure
     # (a long straight wall, a row of poles) above the true overlap.
+    tri = np.zeros((0, 3), dtype=np.int64)
     if ransac_samples > 0:
         rng = np.random.default_rng(seed)
         tri = rng.integers(0, m, size=(ransac_samples, 3))
@@ -179,8 +234,16 @@ def estimate(
             & (compat[tri[:, 0], tri[:, 2]] > 0)
         )
         tri = tri[ok]
-        if len(tri):
-            hyps.append(kabsch(s[tri], t[tri]))
+    if not reference:
+        best, inliers = kernels.consensus_search(
+            s, t, np.ascontiguousarray(sets, dtype=np.int64), np.ascontiguousarray(wts, np.float64),
+            np.ascontiguousarray(tri, dtype=np.int64), float(inlier_threshold),
+        )
+        return GlobalResult(best, int(inliers), m, ia, ib)
+
+    hyps = [kabsch(s[sets], t[sets], wts)]
+    if len(tri):
+        hyps.append(kabsch(s[tri], t[tri]))
     hyps_all = np.concatenate(hyps, axis=0)
     counts = kernels.count_inliers(np.ascontiguousarray(hyps_all), s, t, float(inlier_threshold))
     best = hyps_all[int(np.argmax(counts))]

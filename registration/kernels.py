@@ -179,13 +179,16 @@ def count_inliers(transforms, src, tgt, threshold):  # pragma: no cover - compil
     out = np.zeros(h_count, np.int64)
     t2 = threshold * threshold
     for h in range(h_count):
-        r = transforms[h]
+        # the twelve entries as locals: the compiler then keeps them in registers
+        r00, r01, r02, r03 = transforms[h, 0, 0], transforms[h, 0, 1], transforms[h, 0, 2], transforms[h, 0, 3]
+        r10, r11, r12, r13 = transforms[h, 1, 0], transforms[h, 1, 1], transforms[h, 1, 2], transforms[h, 1, 3]
+        r20, r21, r22, r23 = transforms[h, 2, 0], transforms[h, 2, 1], transforms[h, 2, 2], transforms[h, 2, 3]
         c = 0
         for n in range(src.shape[0]):
             x, y, z = src[n, 0], src[n, 1], src[n, 2]
-            dx = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + r[0, 3] - tgt[n, 0]
-            dy = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + r[1, 3] - tgt[n, 1]
-            dz = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + r[2, 3] - tgt[n, 2]
+            dx = r00 * x + r01 * y + r02 * z + r03 - tgt[n, 0]
+            dy = r10 * x + r11 * y + r12 * z + r13 - tgt[n, 1]
+            dz = r20 * x + r21 * y + r22 * z + r23 - tgt[n, 2]
             if dx * dx + dy * dy + dz * dz < t2:
                 c += 1
         out[h] = c
@@ -208,3 +211,443 @@ def length_compatibility(src, tgt, threshold):  # pragma: no cover - compiled
                 out[a, b] = 1.0
                 out[b, a] = 1.0
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def mutual_nn(gram, na, nb):  # pragma: no cover - compiled
+    """Nearest neighbours both ways in one pass over the (A, B) float32 squared distances
+    ``(na[a] + nb[b]) - 2 gram[a, b]``, the same float32 arithmetic as
+    :func:`global_align._mutual_matches_numpy` (``x + x`` is ``2 x`` exactly, and keeps float32
+    where a ``2.0`` literal would widen to float64).
+
+    Returns (ab (A,) int64, best (A,) float32, second (A,) float32, ba (B,) int64): each row's
+    first minimum, its value, the least value elsewhere in the row (inf for one column), and
+    each column's first minimum, as ``np.argmin`` breaks ties.
+    """
+    n_a, n_b = gram.shape
+    ab = np.zeros(n_a, np.int64)
+    best = np.full(n_a, np.inf, np.float32)
+    second = np.full(n_a, np.inf, np.float32)
+    ba = np.zeros(n_b, np.int64)
+    col = np.full(n_b, np.inf, np.float32)
+    for a in range(n_a):
+        bst = np.float32(np.inf)
+        snd = np.float32(np.inf)
+        arg = 0
+        for b in range(n_b):
+            g = gram[a, b]
+            v = (na[a] + nb[b]) - (g + g)
+            if v < bst:
+                snd = bst
+                bst = v
+                arg = b
+            elif v < snd:
+                snd = v
+            if v < col[b]:
+                col[b] = v
+                ba[b] = a
+        ab[a] = arg
+        best[a] = bst
+        second[a] = snd
+    return ab, best, second, ba
+
+
+@numba.njit(cache=True, nogil=True)
+def grid_index(points, origin, cell, dims):  # pragma: no cover - compiled
+    """A dense cell grid over ``points`` (N, 3): points sorted by cell, and each cell's start.
+
+    Cell (x, y, z) = floor((p - origin) / cell), flattened as (x * dims[1] + y) * dims[2] + z;
+    returns (order (N,) int64, start (cells + 1,) int64): cell c holds
+    ``points[order[start[c]:start[c + 1]]]``.
+    """
+    n = points.shape[0]
+    n_cells = dims[0] * dims[1] * dims[2]
+    key = np.empty(n, np.int64)
+    start = np.zeros(n_cells + 1, np.int64)
+    for p in range(n):
+        cx = int(math.floor((points[p, 0] - origin[0]) / cell))
+        cy = int(math.floor((points[p, 1] - origin[1]) / cell))
+        cz = int(math.floor((points[p, 2] - origin[2]) / cell))
+        k = (cx * dims[1] + cy) * dims[2] + cz
+        key[p] = k
+        start[k + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for p in range(n):
+        order[fill[key[p]]] = p
+        fill[key[p]] += 1
+    return order, start
+
+
+@numba.njit(cache=True, nogil=True)
+def grid_nearest(points, order, start, origin, cell, dims, queries, bound):  # pragma: no cover
+    """Distance from each query (Q, 3) to its nearest point of a :func:`grid_index` grid, inf
+    where none is closer than ``bound``, as ``cKDTree.query(k=1, distance_upper_bound=bound)``
+    answers. Cells are at least ``2 * bound`` wide, so the cube of half-side ``bound`` around a
+    query, which holds every point that can count, overlaps at most 2 cells an axis (8 cells,
+    where 1-bound cells would need 27 and a grid 8x the size).
+    """
+    n_q = queries.shape[0]
+    out = np.full(n_q, np.inf)
+    b2 = bound * bound
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for q in range(n_q):
+        empty = False
+        for a in range(3):
+            # Clipped before the integer cast: a query far off the grid has no cell to visit.
+            u0 = min(max((queries[q, a] - bound - origin[a]) / cell, -1.0), dims[a] + 0.0)
+            u1 = min(max((queries[q, a] + bound - origin[a]) / cell, -1.0), dims[a] + 0.0)
+            lo[a] = max(int(math.floor(u0)), 0)
+            hi[a] = min(int(math.floor(u1)), dims[a] - 1)
+            if lo[a] > hi[a]:
+                empty = True
+        if empty:
+            continue
+        x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
+        best = np.inf
+        for ix in range(lo[0], hi[0] + 1):
+            for iy in range(lo[1], hi[1] + 1):
+                base = (ix * dims[1] + iy) * dims[2]
+                for iz in range(lo[2], hi[2] + 1):
+                    c = base + iz
+                    for s in range(start[c], start[c + 1]):
+                        p = order[s]
+                        dx = x - points[p, 0]
+                        dy = y - points[p, 1]
+                        dz = z - points[p, 2]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 < best:
+                            best = d2
+        if best < b2:
+            out[q] = math.sqrt(best)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def crop_range(points, min_r2, max_r2):  # pragma: no cover - compiled
+    """The rows of ``points`` (N, 3) with ``min_r2 <= |p|^2 <= max_r2``, in order, as (M, 3)
+    float64: one pass instead of a norm, two masks and a boolean gather of the numpy form."""
+    n = points.shape[0]
+    keep = np.empty(n, np.bool_)
+    m = 0
+    for p in range(n):
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        r2 = x * x + y * y + z * z
+        k = r2 >= min_r2 and r2 <= max_r2
+        keep[p] = k
+        m += k
+    out = np.empty((m, 3))
+    r = 0
+    for p in range(n):
+        if keep[p]:
+            out[r, 0] = points[p, 0]
+            out[r, 1] = points[p, 1]
+            out[r, 2] = points[p, 2]
+            r += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def moments_eigh(mean, m2):  # pragma: no cover - compiled
+    """Per point: the eigenvalues (ascending) of the covariance ``m2 - mean mean^T`` (the
+    :func:`neighbour_moments` layout) and the unit eigenvector of the smallest.
+
+    Cyclic Jacobi rotations on each 3x3 matrix, ~3x faster than ``np.linalg.eigh``'s per-matrix
+    LAPACK calls on a scan's few thousand points; eigenvalues agree with LAPACK to ~1e-15 of the
+    largest, eigenvectors wherever the two smallest eigenvalues are apart (where they nearly
+    tie, as on a pole, the normal is not defined by the data and either answer is arbitrary).
+    """
+    n = mean.shape[0]
+    evals = np.empty((n, 3))
+    evec = np.empty((n, 3))
+    a = np.empty((3, 3))
+    v = np.empty((3, 3))
+    for k in range(n):
+        a[0, 0] = m2[k, 0] - mean[k, 0] * mean[k, 0]
+        a[0, 1] = m2[k, 1] - mean[k, 0] * mean[k, 1]
+        a[0, 2] = m2[k, 2] - mean[k, 0] * mean[k, 2]
+        a[1, 1] = m2[k, 3] - mean[k, 1] * mean[k, 1]
+        a[1, 2] = m2[k, 4] - mean[k, 1] * mean[k, 2]
+        a[2, 2] = m2[k, 5] - mean[k, 2] * mean[k, 2]
+        a[1, 0] = a[0, 1]
+        a[2, 0] = a[0, 2]
+        a[2, 1] = a[1, 2]
+        for i in range(3):
+            for j in range(3):
+                v[i, j] = 1.0 if i == j else 0.0
+        for _sweep in range(30):  # converges in 3-5 sweeps
+            off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+            diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+            if off <= 1e-30 * diag or off == 0.0:  # off-diagonal at ~1e-15 of the diagonal
+                break
+            for p in range(2):
+                for q in range(p + 1, 3):
+                    apq = a[p, q]
+                    if apq == 0.0:
+                        continue
+                    theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                    if theta < 0.0:
+                        t = -t
+                    c = 1.0 / math.sqrt(t * t + 1.0)
+                    s = t * c
+                    for r in range(3):
+                        arp = a[r, p]
+                        arq = a[r, q]
+                        a[r, p] = c * arp - s * arq
+                        a[r, q] = s * arp + c * arq
+                    for r in range(3):
+                        apr = a[p, r]
+                        aqr = a[q, r]
+                        a[p, r] = c * apr - s * aqr
+                        a[q, r] = s * apr + c * aqr
+                    for r in range(3):
+                        vrp = v[r, p]
+                        vrq = v[r, q]
+                        v[r, p] = c * vrp - s * vrq
+                        v[r, q] = s * vrp + c * vrq
+        d0, d1, d2 = a[0, 0], a[1, 1], a[2, 2]
+        i0, i1, i2 = 0, 1, 2  # a three-element sort, ascending
+        if d0 > d1:
+            d0, d1 = d1, d0
+            i0, i1 = i1, i0
+        if d1 > d2:
+            d1, d2 = d2, d1
+            i1, i2 = i2, i1
+        if d0 > d1:
+            d0, d1 = d1, d0
+            i0, i1 = i1, i0
+        evals[k, 0] = d0
+        evals[k, 1] = d1
+        evals[k, 2] = d2
+        for r in range(3):
+            evec[k, r] = v[r, i0]
+    return evals, evec
+
+
+_VOXEL_INVALID = np.iinfo(np.int64).max
+
+
+@numba.njit(cache=True, nogil=True)
+def voxel_keys(points, inv_leaf):  # pragma: no cover - compiled
+    """small_gicp's voxel key of each point: floor(p * inv_leaf) + 2^20 per axis, 21 bits each
+    as x | y << 21 | z << 42 (so sorting the keys orders voxels by z, y, x as it does); a
+    coordinate outside the 21-bit range gets the largest int64 (small_gicp drops those)."""
+    n = points.shape[0]
+    keys = np.empty(n, np.int64)
+    mask = (1 << 21) - 1
+    off = 1 << 20
+    for p in range(n):
+        fx = math.floor(points[p, 0] * inv_leaf)
+        fy = math.floor(points[p, 1] * inv_leaf)
+        fz = math.floor(points[p, 2] * inv_leaf)
+        if (abs(fx) > 2.0 * off) or (abs(fy) > 2.0 * off) or (abs(fz) > 2.0 * off):
+            keys[p] = _VOXEL_INVALID
+            continue
+        cx = int(fx) + off
+        cy = int(fy) + off
+        cz = int(fz) + off
+        if cx < 0 or cy < 0 or cz < 0 or cx > mask or cy > mask or cz > mask:
+            keys[p] = _VOXEL_INVALID
+        else:
+            keys[p] = cx | (cy << 21) | (cz << 42)
+    return keys
+
+
+@numba.njit(cache=True, nogil=True)
+def voxel_means(points, keys, order):  # pragma: no cover - compiled
+    """Mean of the points of each run of equal keys along ``order`` (the keys' stable argsort),
+    voxels in key order, invalid keys (sorted last) left out: (M, 3) float64."""
+    n = order.shape[0]
+    out = np.empty((n, 3))
+    m = 0
+    i = 0
+    while i < n:
+        k = keys[order[i]]
+        if k == _VOXEL_INVALID:
+            break
+        sx = 0.0
+        sy = 0.0
+        sz = 0.0
+        c = 0
+        while i < n and keys[order[i]] == k:
+            p = order[i]
+            sx += points[p, 0]
+            sy += points[p, 1]
+            sz += points[p, 2]
+            c += 1
+            i += 1
+        out[m, 0] = sx / c
+        out[m, 1] = sy / c
+        out[m, 2] = sz / c
+        m += 1
+    return out[:m]
+
+
+@numba.njit(cache=True, nogil=True)
+def _jacobi_eigen(a, v):  # pragma: no cover - compiled
+    """Cyclic Jacobi rotations on the symmetric ``a`` (D, D) in place until its off-diagonal is
+    ~1e-15 of its diagonal; ``v`` (D, D, identity on entry) collects the eigenvectors as
+    columns, the eigenvalues are left on ``a``'s diagonal. The size is read from the array, not
+    written as a constant: constant 3- and 4-trip loops were unrolled by LLVM into code that
+    took ~10 s a function to compile."""
+    dim = a.shape[0]
+    for _sweep in range(30):  # converges in 3-6 sweeps
+        off = 0.0
+        diag = 0.0
+        for i in range(dim):
+            diag += a[i, i] * a[i, i]
+            for j in range(i + 1, dim):
+                off += a[i, j] * a[i, j]
+        if off <= 1e-30 * diag or off == 0.0:
+            return
+        for p in range(dim - 1):
+            for q in range(p + 1, dim):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for r in range(dim):
+                    arp = a[r, p]
+                    arq = a[r, q]
+                    a[r, p] = c * arp - s * arq
+                    a[r, q] = s * arp + c * arq
+                for r in range(dim):
+                    apr = a[p, r]
+                    aqr = a[q, r]
+                    a[p, r] = c * apr - s * aqr
+                    a[q, r] = s * apr + c * aqr
+                for r in range(dim):
+                    vrp = v[r, p]
+                    vrq = v[r, q]
+                    v[r, p] = c * vrp - s * vrq
+                    v[r, q] = s * vrp + c * vrq
+
+
+@numba.njit(cache=True, nogil=True)
+def _top_eigenvector4(n4):  # pragma: no cover - compiled
+    """Unit eigenvector of the largest eigenvalue of a symmetric 4x4 (:func:`_jacobi_eigen`)."""
+    a = n4.copy()
+    v = np.eye(a.shape[0])
+    _jacobi_eigen(a, v)
+    top = 0
+    for i in range(1, a.shape[0]):
+        if a[i, i] > a[top, top]:
+            top = i
+    out = v[:, top].copy()
+    norm = math.sqrt(np.sum(out * out))
+    return out / norm
+
+
+@numba.njit(cache=True, nogil=True)
+def _kabsch_one(src, tgt, idx, w):  # pragma: no cover - compiled
+    """The weighted least-squares rotation and translation of ``src[idx] -> tgt[idx]``, as
+    :func:`global_align.kabsch` (no reflections), by Horn's quaternion method: the largest
+    eigenvector of a 4x4 built from the cross-covariance, found by Jacobi rotations, where
+    the SVD costs ~4 us a call in LAPACK's overhead. The two agree wherever the fit is unique
+    (three or more points not on one line), to rounding."""
+    n = idx.shape[0]
+    tot = 0.0
+    for r in range(n):
+        tot += w[r]
+    tot = max(tot, 1e-12)
+    cs = np.zeros(3)
+    ct = np.zeros(3)
+    for r in range(n):
+        wr = w[r] / tot
+        for a in range(3):
+            cs[a] += wr * src[idx[r], a]
+            ct[a] += wr * tgt[idx[r], a]
+    h = np.zeros((3, 3))  # sum w (s - cs)(t - ct)^T
+    for r in range(n):
+        wr = w[r] / tot
+        for a in range(3):
+            da = src[idx[r], a] - cs[a]
+            for b in range(3):
+                h[a, b] += wr * da * (tgt[idx[r], b] - ct[b])
+    sxx, sxy, sxz = h[0, 0], h[0, 1], h[0, 2]
+    syx, syy, syz = h[1, 0], h[1, 1], h[1, 2]
+    szx, szy, szz = h[2, 0], h[2, 1], h[2, 2]
+    n4 = np.empty((4, 4))
+    n4[0, 0] = sxx + syy + szz
+    n4[0, 1] = syz - szy
+    n4[0, 2] = szx - sxz
+    n4[0, 3] = sxy - syx
+    n4[1, 1] = sxx - syy - szz
+    n4[1, 2] = sxy + syx
+    n4[1, 3] = szx + sxz
+    n4[2, 2] = -sxx + syy - szz
+    n4[2, 3] = syz + szy
+    n4[3, 3] = -sxx - syy + szz
+    for i in range(4):
+        for j in range(i):
+            n4[i, j] = n4[j, i]
+    q = _top_eigenvector4(n4)
+    q0, qx, qy, qz = q[0], q[1], q[2], q[3]
+    out = np.eye(4)
+    out[0, 0] = q0 * q0 + qx * qx - qy * qy - qz * qz
+    out[0, 1] = 2.0 * (qx * qy - q0 * qz)
+    out[0, 2] = 2.0 * (qx * qz + q0 * qy)
+    out[1, 0] = 2.0 * (qy * qx + q0 * qz)
+    out[1, 1] = q0 * q0 - qx * qx + qy * qy - qz * qz
+    out[1, 2] = 2.0 * (qy * qz - q0 * qx)
+    out[2, 0] = 2.0 * (qz * qx - q0 * qy)
+    out[2, 1] = 2.0 * (qz * qy + q0 * qx)
+    out[2, 2] = q0 * q0 - qx * qx - qy * qy + qz * qz
+    for i in range(3):
+        out[i, 3] = ct[i] - (out[i, 0] * cs[0] + out[i, 1] * cs[1] + out[i, 2] * cs[2])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _residuals(transform, src, tgt):  # pragma: no cover - compiled
+    m = src.shape[0]
+    res = np.empty(m)
+    for n in range(m):
+        d2 = 0.0
+        for a in range(3):
+            v = (transform[a, 0] * src[n, 0] + transform[a, 1] * src[n, 1]
+                 + transform[a, 2] * src[n, 2] + transform[a, 3]) - tgt[n, a]
+            d2 += v * v
+        res[n] = math.sqrt(d2)
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def consensus_search(src, tgt, sets, weights, triples, threshold):  # pragma: no cover
+    """The hypothesis stage of :func:`global_align.estimate` in one compiled call: a weighted
+    Kabsch fit per consensus set (S, k) and per triple (T, 3), the first with most inliers,
+    refitted on its inliers at ``threshold`` and at two thirds of it.
+
+    Returns (transform (4, 4), inliers at ``threshold``).
+    """
+    n_h = sets.shape[0] + triples.shape[0]
+    hyps = np.empty((n_h, 4, 4))
+    for h in range(sets.shape[0]):
+        hyps[h] = _kabsch_one(src, tgt, sets[h], weights[h])
+    ones3 = np.ones(3)
+    for h in range(triples.shape[0]):
+        hyps[sets.shape[0] + h] = _kabsch_one(src, tgt, triples[h], ones3)
+    counts = count_inliers(hyps, src, tgt, threshold)
+    best = hyps[np.argmax(counts)].copy()
+    m = src.shape[0]
+    for step in range(2):
+        thr = threshold if step == 0 else threshold * 2.0 / 3.0
+        res = _residuals(best, src, tgt)
+        inl = np.nonzero(res < thr)[0]
+        if inl.shape[0] >= 3:
+            best = _kabsch_one(src, tgt, inl, np.ones(inl.shape[0]))
+    res = _residuals(best, src, tgt)
+    inliers = 0
+    for n in range(m):
+        if res[n] < threshold:
+            inliers += 1
+    return best, inliers

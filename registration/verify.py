@@ -14,12 +14,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from registration.errors import RegistrationInputError
 from registration.features import RegCloud, prepare_for_registration
 from registration.fine_align import fine_align
 from registration.global_align import GlobalResult, estimate
+from registration.nearest import nearest_within, prepare_nearest
 
 
 @dataclass(frozen=True)
@@ -43,10 +43,19 @@ class RegistrationConfig:
         fitness_distance: a source point counts for the fitness when a target point is this
             close after alignment, metres (None: 1 voxel).
         fine_candidates: in :func:`verify_candidates`, only this many candidates, those with
-            the most global inliers, are refined and scored in full; the others keep their
-            global estimate (None: all). The re-ranking is by inliers, which the global step
-            already gives, and only the best candidate's pose is answered, so refining the
-            tail of the list only costs time (measured in bench/registration.py).
+            the most global inliers, are refined by the fine step; the others keep their
+            global estimate, scored the same way (None: all). The re-ranking is by inliers,
+            which the global step already gives, and only the best candidate's pose is
+            answered, so refining the rest of the list only costs time: one GICP instead of
+            three was the same pose on every query of bench/registration.py and ~25% less
+            verification time (the others' inliers move by at most 2 between their global and
+            refined transforms).
+        early_exit_inliers: in :func:`verify_candidates`, stop after the first candidate (in
+            the order given, i.e. the descriptor's rank) whose global estimate has at least
+            this many inliers; the candidates after it are not registered and come back with
+            ``skipped=True`` and zero scores. None (the default) registers every candidate:
+            an early exit trades the re-ranking among the rest (and noticing an ambiguous
+            second place) for time, a choice for the caller.
         seed: RANSAC seed; the same seed gives the same result.
     """
 
@@ -64,7 +73,8 @@ class RegistrationConfig:
     fine_iterations: int = 20
     fine_min_inliers: int = 5
     fitness_distance: float | None = None
-    fine_candidates: int | None = 3
+    fine_candidates: int | None = 1
+    early_exit_inliers: int | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -76,6 +86,14 @@ class RegistrationConfig:
             )
         if self.max_keypoints < 3 or self.max_matches < 3:
             raise RegistrationInputError("max_keypoints and max_matches must be at least 3")
+        if self.fine_candidates is not None and self.fine_candidates < 0:
+            raise RegistrationInputError(
+                f"fine_candidates must be None or at least 0, got {self.fine_candidates}"
+            )
+        if self.early_exit_inliers is not None and self.early_exit_inliers < 1:
+            raise RegistrationInputError(
+                f"early_exit_inliers must be None or at least 1, got {self.early_exit_inliers}"
+            )
 
 
 @dataclass(frozen=True)
@@ -92,6 +110,8 @@ class RegistrationResult:
         correspondences: mutual feature matches the global step considered.
         time_ms: wall time of this call, with a per-stage breakdown in ``stages_ms``
             (``features``, ``global``, ``fine``, ``score``).
+        refined: whether the fine step ran on this transform (see ``fine_candidates``).
+        skipped: not registered at all (``early_exit_inliers``): identity, zero scores.
     """
 
     transform: np.ndarray
@@ -101,6 +121,8 @@ class RegistrationResult:
     correspondences: int
     time_ms: float
     stages_ms: dict[str, float] = field(default_factory=dict)
+    refined: bool = False
+    skipped: bool = False
 
 
 def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None) -> RegCloud:
@@ -126,14 +148,6 @@ def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str) -> R
         return prepare(x, cfg)
     except RegistrationInputError as e:
         raise RegistrationInputError(f"{what}: {e}") from None
-
-
-def _target_tree(cloud: RegCloud) -> cKDTree:
-    tree = cloud._cache.get("kdtree")
-    if tree is None:
-        tree = cKDTree(np.asarray(cloud.points, dtype=np.float64))
-        cloud._cache["kdtree"] = tree
-    return tree
 
 
 def register(
@@ -195,7 +209,8 @@ def _finish(src: RegCloud, tgt: RegCloud, stage: tuple[GlobalResult, float],
     thr = _threshold(cfg)
     t2 = time.perf_counter()
     transform = glob.transform
-    if refine and cfg.fine_method != "none" and glob.inliers >= max(3, cfg.fine_min_inliers):
+    refined = refine and cfg.fine_method != "none" and glob.inliers >= max(3, cfg.fine_min_inliers)
+    if refined:
         dmax = cfg.fine_max_distance if cfg.fine_max_distance is not None else 2.0 * cfg.voxel
         transform = fine_align(
             src,
@@ -209,7 +224,7 @@ def _finish(src: RegCloud, tgt: RegCloud, stage: tuple[GlobalResult, float],
     # Score the final transform: fitness/RMSE on all voxel points, inliers on the matches.
     fdist = cfg.fitness_distance if cfg.fitness_distance is not None else cfg.voxel
     pts = np.asarray(src.points, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
-    d, _ = _target_tree(tgt).query(pts, k=1, distance_upper_bound=fdist)
+    d = nearest_within(tgt, pts, fdist)
     close = np.isfinite(d)
     fitness = float(close.mean())
     rmse = float(np.sqrt(np.mean(d[close] ** 2))) if close.any() else float("inf")
@@ -233,6 +248,7 @@ def _finish(src: RegCloud, tgt: RegCloud, stage: tuple[GlobalResult, float],
         correspondences=glob.correspondences,
         time_ms=sum(ms.values()),
         stages_ms=ms,
+        refined=refined,
     )
 
 
@@ -251,16 +267,19 @@ def verify_candidates(
     frame (the query's pose in the candidate frame), as ``register(query, candidate)`` would.
     ``fitness`` is the fraction of the *candidate's* points the aligned query explains.
 
-    A cascade: every candidate gets the global estimate; only the ``config.fine_candidates``
-    with the most global inliers are refined by the fine step (see :class:`RegistrationConfig`).
+    A cascade: every candidate gets the global estimate (unless ``config.early_exit_inliers``
+    stops the list early); only the ``config.fine_candidates`` with the most global inliers are
+    refined by the fine step (see :class:`RegistrationConfig`).
 
     Args:
         query: raw (N, 3) points or a prepared cloud.
         candidates: prepared clouds (e.g. :meth:`RegCloud.from_compact` of stored entries).
         config: settings; default :class:`RegistrationConfig`.
-        workers: threads registering candidates side by side (the compiled loops, BLAS and
-            small_gicp release the GIL; limit numpy's BLAS to one thread per worker, see
-            :func:`limit_blas_threads`).
+        workers: threads registering candidates side by side. The compiled loops and BLAS
+            release the GIL, but small_gicp holds it (measured: a Python thread runs at a tenth
+            of its speed beside its covariance estimation) and the global step's numpy glue is
+            many small calls, so a second thread gains little (bench/registration.py); limit
+            numpy's BLAS to one thread per worker (:func:`limit_blas_threads`).
 
     Returns:
         One :class:`RegistrationResult` per candidate, in the candidates' order; the query's
@@ -272,17 +291,32 @@ def verify_candidates(
     prep_ms = (time.perf_counter() - t0) * 1e3
     if not candidates:
         return []
-    _target_tree(q)  # the query's shared structures, built before threads read them
+    # the query's shared structures, built before threads read them
+    prepare_nearest(q, cfg.fitness_distance if cfg.fitness_distance is not None else cfg.voxel)
     with _pool(workers, len(candidates)) as run:
-        stages = run(lambda c: _global(c, q, cfg), candidates)
-        order = sorted(range(len(candidates)), key=lambda i: -stages[i][0].inliers)
+        if cfg.early_exit_inliers is None:
+            stages = run(lambda c: _global(c, q, cfg), candidates)
+        else:
+            stages = []  # in rank order, one at a time: the point is to stop early
+            for c in candidates:
+                stages.append(_global(c, q, cfg))
+                if stages[-1][0].inliers >= cfg.early_exit_inliers:
+                    break
+        done = len(stages)
+        order = sorted(range(done), key=lambda i: -stages[i][0].inliers)
         fine = set(order if cfg.fine_candidates is None else order[: cfg.fine_candidates])
         if cfg.fine_method != "none" and fine:
             from registration.fine_align import prepare_target
 
             prepare_target(q, cfg.fine_method)
         results = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=i in fine),
-                      list(range(len(candidates))))
+                      list(range(done)))
+    results += [
+        RegistrationResult(np.eye(4), 0.0, 0, float("inf"), 0, 0.0,
+                           {"features": 0.0, "global": 0.0, "fine": 0.0, "score": 0.0},
+                           skipped=True)
+        for _ in range(done, len(candidates))
+    ]
     out = []
     for i, r in enumerate(results):
         extra = prep_ms if i == 0 else 0.0
@@ -297,6 +331,8 @@ def verify_candidates(
                 correspondences=r.correspondences,
                 time_ms=r.time_ms + extra,
                 stages_ms=stages_ms,
+                refined=r.refined,
+                skipped=r.skipped,
             )
         )
     return out

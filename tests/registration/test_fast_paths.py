@@ -1,0 +1,232 @@
+"""The verification fast paths equal their references: matches, Kabsch, nearest distances, crop,
+and the cascade's switches (how many candidates are refined, the opt-in early exit)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from registration import (
+    RegCloud,
+    RegistrationConfig,
+    RegistrationInputError,
+    kernels,
+    prepare,
+    verify_candidates,
+)
+from registration.features import voxel_downsample
+from registration.global_align import _kabsch_einsum, kabsch, mutual_matches
+from registration.nearest import nearest_within
+from tests.registration.conftest import apply, kitti_scan, rigid
+
+
+@pytest.fixture(scope="module")
+def clouds(kitti_mini):
+    """A query and stored candidates (read back from their compact form) of KITTI 00 and 01."""
+    q = prepare(kitti_scan(kitti_mini, "00", 0))
+    cands = [RegCloud.from_compact(prepare(kitti_scan(kitti_mini, s, f)).to_compact())
+             for s, f in (("00", 4), ("00", 9), ("01", 0))]
+    return q, cands
+
+
+def _random_cloud(n: int, seed: int) -> RegCloud:
+    pts = np.random.default_rng(seed).uniform(-30, 30, (n, 3)).astype(np.float32)
+    return RegCloud(pts, np.zeros_like(pts), np.arange(3, dtype=np.int32),
+                    np.zeros((3, 33), np.float32), 1.0)
+
+
+def test_mutual_matches_equal_the_dense_reference(clouds):
+    q, cands = clouds
+    for c in cands:
+        for cap in (600, 120, 3):  # uncut, and cut by the ratio ranking
+            got = mutual_matches(c.features, q.features, cap)
+            want = mutual_matches(c.features, q.features, cap, reference=True)
+            assert len(got[0]) > 2
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+def test_mutual_matches_break_ties_as_argmin():
+    # Repeated descriptors: every row has several equal minima, and one column is the only one.
+    rng = np.random.default_rng(4)
+    base = rng.integers(0, 4, (30, 33)).astype(np.float32)
+    fa = np.concatenate([base, base[:10]])
+    fb = np.concatenate([base[::-1], base[:5]])
+    for cap in (100, 7):
+        got = mutual_matches(fa, fb, cap)
+        want = mutual_matches(fa, fb, cap, reference=True)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    got = mutual_matches(fa, fb[:1], 5)
+    assert np.array_equal(got[0], mutual_matches(fa, fb[:1], 5, reference=True)[0])
+
+
+@pytest.mark.parametrize("shape", [(48, 24), (100, 3), (300,), (2, 5, 4)])
+def test_kabsch_equals_the_einsum_reference(shape):
+    rng = np.random.default_rng(5)
+    src = rng.normal(0, 10, shape + (3,))
+    tgt = rng.normal(0, 10, shape + (3,))
+    for w in (None, rng.random(shape)):
+        got, want = kabsch(src, tgt, w), _kabsch_einsum(src, tgt, w)
+        assert got.shape == shape[:-1] + (4, 4)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    # and it is a rigid motion that recovers a known one exactly
+    truth = rigid(np.linalg.qr(rng.normal(size=(3, 3)))[0] * [1, 1, 1], (1.0, -2.0, 3.0))
+    if np.linalg.det(truth[:3, :3]) < 0:
+        truth[:3, 2] *= -1
+    pts = rng.normal(0, 10, (50, 3))
+    np.testing.assert_allclose(kabsch(pts, apply(truth, pts)), truth, atol=1e-9)
+
+
+@pytest.mark.parametrize("bound", [0.3, 1.0, 2.5])
+def test_grid_nearest_equals_the_kd_tree(clouds, bound):
+    q, cands = clouds
+    rng = np.random.default_rng(6)
+    pts = np.concatenate([
+        np.asarray(cands[0].points, np.float64) + rng.normal(0, 0.5, (len(cands[0]), 3)),
+        rng.uniform(-500, 500, (200, 3)),  # far off the grid on every side
+        np.asarray(q.points[:50], np.float64) + [bound, 0, 0],  # exactly at the bound: not within
+    ])
+    got = nearest_within(q, pts, bound)
+    want = cKDTree(np.asarray(q.points, np.float64)).query(pts, k=1, distance_upper_bound=bound)[0]
+    assert np.isfinite(got).sum() > 100
+    assert np.array_equal(got, want)
+    assert np.array_equal(nearest_within(q, pts, bound, reference=True), want)
+
+
+def test_grid_nearest_falls_back_to_the_tree_for_a_huge_grid():
+    cloud = _random_cloud(500, 7)
+    cloud.points[0] = [5000.0, 5000.0, 5000.0]  # a 10 km box at 0.5 m: far too many cells
+    pts = np.random.default_rng(8).uniform(-30, 30, (300, 3))
+    got = nearest_within(cloud, pts, 0.5)
+    assert cloud._cache["grid:0.5"] is None  # the tree answered
+    want = cKDTree(np.asarray(cloud.points, np.float64)).query(pts, k=1, distance_upper_bound=0.5)[0]
+    assert np.array_equal(got, want)
+    with pytest.raises(ValueError, match="bound"):
+        nearest_within(cloud, pts, 0.0)
+
+
+def test_crop_range_equals_the_numpy_masks():
+    rng = np.random.default_rng(9)
+    pts = rng.normal(0, 30, (20000, 3))
+    pts[:4] = [[1.0, 0, 0], [0, 60.0, 0], [0.5, 0, 0], [0, 0, -60.0000001]]  # on and past the edges
+    r2 = np.einsum("ij,ij->i", pts, pts)
+    for lo, hi in ((1.0, 60.0), (0.0, np.inf), (5.0, 6.0)):
+        want = pts[(r2 >= lo * lo) & (r2 <= hi * hi)]
+        assert np.array_equal(kernels.crop_range(pts, lo * lo, hi * hi), want)
+
+
+def test_only_fine_candidates_are_refined_and_early_exit_skips_the_rest(clouds):
+    q, cands = clouds
+    every = verify_candidates(q, cands, RegistrationConfig(fine_candidates=None))
+    top1 = verify_candidates(q, cands, RegistrationConfig())  # the default: one refined
+    assert RegistrationConfig().fine_candidates == 1
+    assert sum(r.refined for r in top1) == 1 and all(r.refined for r in every[:2])
+    best = max(range(len(top1)), key=lambda i: top1[i].inliers)
+    assert top1[best].refined
+    # the refined candidate is registered exactly as when all are refined
+    np.testing.assert_array_equal(top1[best].transform, every[best].transform)
+    assert (top1[best].inliers, top1[best].fitness) == (every[best].inliers, every[best].fitness)
+    # the others keep their global estimate: scores close to the refined ones
+    for a, b in zip(top1, every, strict=True):
+        assert abs(a.inliers - b.inliers) <= max(3, 0.1 * b.inliers)
+    # an early exit after the first clearly verified candidate (00/4 is 4 frames away)
+    early = verify_candidates(q, cands, RegistrationConfig(early_exit_inliers=20))
+    assert not early[0].skipped and early[0].inliers >= 20 and early[0].refined
+    assert all(r.skipped and r.inliers == 0 and r.fitness == 0.0 for r in early[1:])
+    np.testing.assert_array_equal(early[0].transform, every[0].transform)
+    # a threshold nobody reaches registers everything, as without one
+    none = verify_candidates(q, cands, RegistrationConfig(early_exit_inliers=10_000))
+    assert [r.inliers for r in none] == [r.inliers for r in top1]
+
+
+@pytest.mark.parametrize("bad", [{"fine_candidates": -1}, {"early_exit_inliers": 0}])
+def test_bad_cascade_settings_are_refused(bad):
+    with pytest.raises(RegistrationInputError, match=next(iter(bad))):
+        RegistrationConfig(**bad)
+
+
+def test_voxel_downsample_equals_small_gicp(kitti_mini):
+    # The same voxels in the same order; means equal up to the order small_gicp sums them in.
+    for seq, frame in (("00", 0), ("01", 7), ("05", 3)):
+        xyz = kitti_scan(kitti_mini, seq, frame)
+        pts = kernels.crop_range(xyz, 1.0, 3600.0)
+        for voxel in (1.0, 0.4, 2.5):
+            got = voxel_downsample(pts, voxel)
+            want = voxel_downsample(pts, voxel, reference=True)
+            assert got.shape == want.shape and len(got) > 100
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    # Coordinates beyond small_gicp's 21-bit voxel range are dropped by both.
+    rng = np.random.default_rng(10)
+    pts = rng.uniform(-50, 50, (2000, 3))
+    pts[:2] = [[20000.0, 0.0, 0.0], [0.0, -20000.0, 5.0]]  # 2e6 voxels of 1 cm away
+    got = voxel_downsample(pts, 0.01)
+    want = voxel_downsample(pts, 0.01, reference=True)
+    assert got.shape == want.shape == (1998, 3)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_jacobi_eigen_equals_lapack_and_is_exact_on_ties():
+    rng = np.random.default_rng(11)
+    n = 2000
+    basis = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+    spectra = rng.uniform(0, 4, (n, 3)) ** 3
+    spectra[:200, 0] = 0.0  # planes
+    spectra[200:400, :2] = 0.0  # lines: the two smallest tie
+    spectra[400:500] = 1.0  # isotropic: all three tie
+    spectra[500:550] = 0.0  # a lone point
+    spectra[550:650, 1] = spectra[550:650, 0] * (1 + 1e-9)  # a near-tie
+    cov = np.einsum("nij,nj,nkj->nik", basis, spectra, basis)
+    mean = rng.normal(0, 3, (n, 3))
+    m2 = np.stack([cov[:, a, b] + mean[:, a] * mean[:, b]
+                   for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))], 1)
+    # the reference decomposes the covariance as the moments give it back (their rounding)
+    for k, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        cov[:, a, b] = cov[:, b, a] = m2[:, k] - mean[:, a] * mean[:, b]
+    evals, vec = kernels.moments_eigh(mean, m2)
+    want_vals, want_vecs = np.linalg.eigh(cov)
+    scale = np.maximum(np.abs(want_vals).max(1, keepdims=True), 1e-12)
+    assert np.all(np.abs(evals - want_vals) <= 1e-12 * scale + 1e-12)
+    np.testing.assert_allclose(np.linalg.norm(vec, axis=1), 1.0, atol=1e-12)
+    # Each answer is an eigenvector of the smallest eigenvalue, ties included ...
+    res = np.einsum("nij,nj->ni", cov, vec) - evals[:, :1] * vec
+    assert np.abs(res).max() <= 1e-10 * scale.max()
+    # ... and LAPACK's own (up to sign) wherever the smallest eigenvalue is apart.
+    gap = (want_vals[:, 1] - want_vals[:, 0]) / scale[:, 0]
+    apart = gap > 1e-6
+    assert apart.sum() > 1000
+    dots = np.abs(np.einsum("ni,ni->n", vec, want_vecs[:, :, 0]))
+    np.testing.assert_allclose(dots[apart], 1.0, atol=1e-9)
+
+
+def test_compiled_hypothesis_search_equals_the_numpy_reference(kitti_mini):
+    # Same-place pairs (many inliers), different places (a handful), the query tilted.
+    from scipy.spatial.transform import Rotation
+
+    from registration.global_align import estimate
+
+    turn = rigid(Rotation.random(random_state=3).as_matrix())
+    q = prepare(apply(turn, kitti_scan(kitti_mini, "00", 0)))
+    for seq, frame in (("00", 1), ("00", 9), ("01", 0), ("05", 9)):
+        c = RegCloud.from_compact(prepare(kitti_scan(kitti_mini, seq, frame)).to_compact())
+        args = (c.keypoint_xyz, q.keypoint_xyz, c.features, q.features)
+        for seed in (0, 5):
+            got = estimate(*args, inlier_threshold=1.5, seed=seed)
+            want = estimate(*args, inlier_threshold=1.5, seed=seed, reference=True)
+            assert got.inliers == want.inliers, (seq, frame, seed)
+            np.testing.assert_allclose(got.transform, want.transform, rtol=0, atol=1e-9)
+            assert np.array_equal(got.src_idx, want.src_idx)
+
+
+def test_horn_fit_equals_kabsch_on_sets_and_triples():
+    rng = np.random.default_rng(12)
+    src = rng.normal(0, 10, (300, 3))
+    tgt = rng.normal(0, 10, (300, 3))
+    sets = rng.integers(0, 300, (60, 24))
+    weights = rng.random((60, 24))
+    triples = rng.integers(0, 300, (60, 3))
+    for idx, w in [(sets[i], weights[i]) for i in range(60)] + [(tri, np.ones(3)) for tri in triples]:
+        if len(set(idx.tolist())) < 3:
+            continue  # repeated points: a line, no unique fit
+        got = kernels._kabsch_one(src, tgt, idx, w)
+        want = _kabsch_einsum(src[idx], tgt[idx], w)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-8)
