@@ -178,7 +178,6 @@ def estimate(
     consensus: int = 24,
     ransac_samples: int = 400,
     seed: int = 0,
-    reference: bool = False,
 ) -> GlobalResult:
     """Estimate the source -> target rigid transform from keypoints and their descriptors.
 
@@ -194,9 +193,6 @@ def estimate(
         consensus: size of a seed's consensus set.
         ransac_samples: random 3-point samples drawn (the compatible ones are fitted).
         seed: seed of the random samples.
-        reference: fit and score the hypotheses in batched numpy instead of one compiled
-            call (:func:`kernels.consensus_search`, ~5x faster on ~150 small fits); the
-            two are tested to agree (same inliers, transforms to 1e-9).
 
     Returns:
         A :class:`GlobalResult`; with fewer than 3 correspondences it is the identity with 0
@@ -234,13 +230,6 @@ def estimate(
             & (compat[tri[:, 0], tri[:, 2]] > 0)
         )
         tri = tri[ok]
-    if not reference:
-        best, inliers = kernels.consensus_search(
-            s, t, np.ascontiguousarray(sets, dtype=np.int64), np.ascontiguousarray(wts, np.float64),
-            np.ascontiguousarray(tri, dtype=np.int64), float(inlier_threshold),
-        )
-        return GlobalResult(best, int(inliers), m, ia, ib)
-
     hyps = [kabsch(s[sets], t[sets], wts)]
     if len(tri):
         hyps.append(kabsch(s[tri], t[tri]))

@@ -196,37 +196,3 @@ def test_jacobi_eigen_equals_lapack_and_is_exact_on_ties():
     assert apart.sum() > 1000
     dots = np.abs(np.einsum("ni,ni->n", vec, want_vecs[:, :, 0]))
     np.testing.assert_allclose(dots[apart], 1.0, atol=1e-9)
-
-
-def test_compiled_hypothesis_search_equals_the_numpy_reference(kitti_mini):
-    # Same-place pairs (many inliers), different places (a handful), the query tilted.
-    from scipy.spatial.transform import Rotation
-
-    from registration.global_align import estimate
-
-    turn = rigid(Rotation.random(random_state=3).as_matrix())
-    q = prepare(apply(turn, kitti_scan(kitti_mini, "00", 0)))
-    for seq, frame in (("00", 1), ("00", 9), ("01", 0), ("05", 9)):
-        c = RegCloud.from_compact(prepare(kitti_scan(kitti_mini, seq, frame)).to_compact())
-        args = (c.keypoint_xyz, q.keypoint_xyz, c.features, q.features)
-        for seed in (0, 5):
-            got = estimate(*args, inlier_threshold=1.5, seed=seed)
-            want = estimate(*args, inlier_threshold=1.5, seed=seed, reference=True)
-            assert got.inliers == want.inliers, (seq, frame, seed)
-            np.testing.assert_allclose(got.transform, want.transform, rtol=0, atol=1e-9)
-            assert np.array_equal(got.src_idx, want.src_idx)
-
-
-def test_horn_fit_equals_kabsch_on_sets_and_triples():
-    rng = np.random.default_rng(12)
-    src = rng.normal(0, 10, (300, 3))
-    tgt = rng.normal(0, 10, (300, 3))
-    sets = rng.integers(0, 300, (60, 24))
-    weights = rng.random((60, 24))
-    triples = rng.integers(0, 300, (60, 3))
-    for idx, w in [(sets[i], weights[i]) for i in range(60)] + [(tri, np.ones(3)) for tri in triples]:
-        if len(set(idx.tolist())) < 3:
-            continue  # repeated points: a line, no unique fit
-        got = kernels._kabsch_one(src, tgt, idx, w)
-        want = _kabsch_einsum(src[idx], tgt[idx], w)
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-8)
