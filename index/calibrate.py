@@ -1,13 +1,22 @@
 """``rpr-index calibrate``: fit verification confidence on the map's own revisits.
 
-Each sampled entry becomes a query (its stored descriptor and its stored registration cloud,
-so nothing is re-encoded); it may not find itself: with several runs its whole run is left
-out, with one run the entries within ``gap`` positions of it along the run are. Its verified
-best answer is correct when within ``radius_m`` of where the entry was taken; queries with no
-entry of the map within that radius are the map's own "unmapped" places, whose every answer is
-wrong. A logistic of the inlier count is fitted to correctness, and the threshold is the
-confidence above which answers were at least ``target_precision`` precise. Both go into the
-manifest's ``calibration``, which the service and ``rpr-index query`` read.
+Each sampled entry becomes a query (its stored registration cloud and descriptor, so nothing
+is re-encoded), tried twice (:func:`place_trials`):
+
+- as a *revisit*: it may not find itself; with several runs its whole run is left out, with
+  one run the entries within ``gap`` positions of it along the run are. Its candidates are
+  right when within ``radius_m`` of where the entry was taken;
+- as an *unmapped place*: every entry within ``unmapped_radius_m`` (25 m) of it is left out
+  too, so every answer is wrong. A map's own revisits rarely hold enough places it lacks;
+  these trials give the calibration the wrong answers a deployed map will be asked about.
+
+A logistic model over a few registration features (:mod:`index.confidence`: inliers, inlier
+ratio, fitness, RMSE, the runner-up at another place, pose agreement, registered offset) is
+fitted to which candidates are right, and the threshold is the lowest confidence at which the
+trials' answers were at least ``target_precision`` precise, measured out of fold. Both go
+into the manifest's ``calibration``, which the service and ``rpr-index query`` read.
+``method="inliers"`` keeps the earlier fit (a logistic of the inlier count on the revisit
+trials alone), and manifests calibrated that way still load and mean what they meant.
 """
 
 from __future__ import annotations
@@ -21,31 +30,46 @@ from pathlib import Path
 import numpy as np
 
 from index import kinds
+from index.confidence import FEATURES, Scored, candidate_features, fit_logistic_model, out_of_fold
 from index.errors import IndexError_
 from index.lock import writer_lock
 from index.manifest import MANIFEST_FILE
 from index.store import MapIndex
-from index.verification import confidence_of, fit_logistic, threshold_for_precision
+from index.verification import confidence_of, fit_logistic, record_pose, threshold_for_precision
 from registration import RegCloud, RegistrationConfig, verify_candidates
 
 log = logging.getLogger(__name__)
 
+UNMAPPED_RADIUS_M = 25.0  # a query with no entry this close is from a place the map lacks
+METHODS = ("logistic", "inliers")
+
 
 def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m: float = 5.0,
               k: int = 10, max_queries: int = 200, gap: int = 50, seed: int = 0,
-              progress: bool = True) -> dict:
+              progress: bool = True, method: str = "logistic",
+              unmapped_radius_m: float = UNMAPPED_RADIUS_M) -> dict:
     """Calibrate an index in place (its manifest's ``calibration``); returns the summary.
+
+    Args:
+        method: ``logistic`` (the feature model, default) or ``inliers`` (the earlier
+            one-feature fit, kept for comparison).
+        unmapped_radius_m: the held-out-place trials leave out every entry this close.
 
     Raises:
         IndexError_: the index stores no clouds, or too few revisits to fit anything.
     """
     if not 0 < target_precision <= 1:
         raise IndexError_(f"target precision must be in (0, 1], got {target_precision}")
+    if method not in METHODS:
+        raise IndexError_(f"calibration method must be one of {', '.join(METHODS)}, got {method!r}")
+    if not 0 < radius_m < unmapped_radius_m:
+        raise IndexError_(f"need 0 < radius ({radius_m}) < unmapped radius ({unmapped_radius_m})")
     index_dir = Path(index_dir)
     with writer_lock(index_dir, "calibrate"):
         mi = MapIndex.open(index_dir, expected_spec=None, mmap=False)
         try:
-            summary = _calibrate(mi, target_precision, radius_m, k, max_queries, gap, seed, progress)
+            summary = _calibrate(mi, target_precision, radius_m, k, max_queries, gap, seed, progress,
+                                 method=method, unmapped_radius_m=unmapped_radius_m)
         finally:
             mi.close()
         manifest = json.loads((index_dir / MANIFEST_FILE).read_text())
@@ -122,8 +146,157 @@ def revisit_trials(mi: MapIndex, *, radius_m: float = 5.0, k: int = 10, max_quer
     return out
 
 
+
+
+def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: float = UNMAPPED_RADIUS_M, k: int = 10,
+                 max_queries: int = 200, gap: int = 50, seed: int = 0, progress: bool = True,
+                 desc: str = "calibrating") -> list[dict]:
+    """Two trials per sampled entry, each its candidates' features and whether each is right.
+
+    - ``revisit``: the entry searched among the entries it may find (other runs; with one run,
+      those more than ``gap`` positions away along it), as :func:`revisit_trials`;
+    - ``held_out``: the same entry searched in the map *without its place*: every entry within
+      ``unmapped_radius_m`` of it is left out, so every answer is wrong. These are the
+      "unmapped" queries a deployed map gets, made from the map itself.
+
+    Returns one dict per trial: ``query`` (id), ``kind``, ``features`` (n, len(FEATURES)),
+    ``right`` (n,) candidate within ``radius_m``, ``inliers``, ``fitness`` (n,), ``mapped``.
+    """
+    if not mi.has_clouds:
+        raise IndexError_(f"{mi.index_dir}: stores no registration clouds (built before verification "
+                          "existed); rebuild it with rpr-index build to calibrate it")
+    records = mi.records()
+    ids = kinds.stored_ids(mi.faiss_index)
+    vectors = kinds.stored_vectors(mi.faiss_index).astype(np.float32)
+    by_id = {r.id: r for r in records}
+    rec_rows = [by_id[int(i)] for i in ids]  # records in storage order (the vectors' rows)
+    row_pos = np.array([(r.x, r.y, r.z) for r in rec_rows], np.float64)
+    row_run = np.array([r.run for r in rec_rows])
+    order = {r.id: n for n, r in enumerate(sorted(records, key=lambda r: (r.run, r.timestamp, r.id)))}
+    row_order = np.array([order[int(i)] for i in ids])
+    row_of = {int(i): n for n, i in enumerate(ids)}
+    several_runs = len(set(row_run.tolist())) > 1
+
+    rng = np.random.default_rng(seed)
+    pool = [r for r in records if mi.cloud(r.id) is not None]
+    if not pool:
+        return []
+    sample = [pool[i] for i in sorted(rng.choice(len(pool), size=min(max_queries, len(pool)), replace=False))]
+    cfg = RegistrationConfig()
+    trials: list[dict] = []
+    from tqdm import tqdm
+
+    for q in tqdm(sample, desc=desc, unit="query", disable=not progress, dynamic_ncols=True):
+        own = mi.cloud(q.id)
+        if own is None:
+            continue
+        row = row_of[q.id]
+        sims = vectors @ vectors[row]
+        dist = np.linalg.norm(row_pos - row_pos[row], axis=1)
+        allowed = row_run != q.run if several_runs else np.abs(row_order - row_order[row]) > gap
+        query = RegCloud.from_compact(own.arrays)
+        for kind, keep in (("revisit", allowed), ("held_out", allowed & (dist > unmapped_radius_m))):
+            rows = np.nonzero(keep)[0]
+            if not len(rows):
+                continue
+            top = rows[np.argsort(-sims[rows], kind="stable")]
+            stored = [(int(ids[r]), c) for r, c in ((r, mi.cloud(int(ids[r]))) for r in top[: 4 * k]) if c is not None][:k]
+            if not stored:
+                continue
+            results = verify_candidates(query, [RegCloud.from_compact(c.arrays) for _, c in stored], cfg)
+            scored = []
+            for (cid, c), res in zip(stored, results, strict=True):
+                rec = by_id[cid]
+                base = record_pose(rec)
+                pose = base @ res.transform if base is not None and c.metric else None
+                scored.append(Scored(inliers=int(res.inliers), correspondences=int(res.correspondences),
+                                     fitness=float(res.fitness), rmse=float(res.rmse),
+                                     offset_m=float(np.linalg.norm(res.transform[:3, 3])) if c.metric else math.nan,
+                                     position=(rec.x, rec.y, rec.z), pose=pose))
+            trials.append({
+                "query": q.id, "kind": kind, "features": candidate_features(scored),
+                "right": np.array([dist[row_of[cid]] <= radius_m for cid, _ in stored], bool),
+                "inliers": np.array([s.inliers for s in scored], np.int64),
+                "fitness": np.array([s.fitness for s in scored], np.float64),
+                "mapped": bool(kind == "revisit" and (keep & (dist <= radius_m)).any())})
+    return trials
+
+
+def best_of(conf: np.ndarray, inliers: np.ndarray) -> int:
+    """The answer among one trial's candidates: the most confident, then the most inliers (the
+    order :func:`index.verification.verify` re-ranks by)."""
+    return int(np.lexsort((-inliers, -conf))[0])
+
+
+def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: int = 0,
+                    features: tuple[str, ...] = FEATURES, l2: float = 1.0) -> tuple[dict, dict]:
+    """Fit the confidence model on ``trials`` (:func:`place_trials`) and choose its threshold.
+
+    The model is fitted on every candidate (right or not); the threshold is the lowest
+    confidence at which the trials' *answers* were at least ``target`` precise, judged on
+    out-of-fold confidences (folds by query entry, so an entry's two trials fall together).
+    Returns (calibration for the manifest, summary figures measured out of fold).
+    """
+    if not trials:
+        raise IndexError_("no calibration trials: the map has no entries with stored clouds")
+    x = np.vstack([t["features"] for t in trials])
+    y = np.concatenate([t["right"] for t in trials])
+    groups = np.concatenate([np.full(len(t["right"]), t["query"]) for t in trials])
+    if y.all() or not y.any():
+        raise IndexError_(f"{len(trials)} calibration trials, {int(y.sum())} of {len(y)} candidates right; "
+                          "need both right and wrong ones (a map with revisits)")
+    oof = out_of_fold(x, y, groups, folds=folds, seed=seed, names=features, l2=l2)
+    ends = np.cumsum([len(t["right"]) for t in trials])
+    answer_conf, answer_right, mapped, held = [], [], [], []
+    for t, stop in zip(trials, ends, strict=True):
+        c = oof[stop - len(t["right"]):stop]
+        b = best_of(c, t["inliers"])
+        answer_conf.append(c[b])
+        answer_right.append(bool(t["right"][b]))
+        mapped.append(t["mapped"])
+        held.append(t["kind"] == "held_out")
+    conf, right = np.array(answer_conf), np.array(answer_right, bool)
+    mapped_a, held_a = np.array(mapped, bool), np.array(held, bool)
+    cut = threshold_for_precision(conf, right, target)
+    model = fit_logistic_model(x, y, names=features, l2=l2)
+    threshold = float(cut) if cut is not None else 1.0  # no cut reaches the target: nothing is matched
+    passed = conf >= threshold
+    calibration = {**model, "calibrated": True, "target_precision": target, "threshold": threshold,
+                   "samples": len({t["query"] for t in trials}), "trials": len(trials), "candidates": int(len(y)), "reached_target": cut is not None}
+    summary = {
+        "queries": len({t["query"] for t in trials}), "trials": len(trials),
+        "correct_at_1": int(right.sum()),
+        "precision_matched": round(float(right[passed].mean()), 4) if passed.any() else None,
+        "recall_matched": round(float((passed & right)[mapped_a].mean()), 4) if mapped_a.any() else None,
+        "unmapped_queries": int(held_a.sum()),
+        "unmapped_unknown": round(float((~passed[held_a]).mean()), 4) if held_a.any() else None,
+    }
+    return calibration, summary
+
+
 def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries: int, gap: int,
-               seed: int, progress: bool) -> dict:
+               seed: int, progress: bool, method: str = "logistic",
+               unmapped_radius_m: float = UNMAPPED_RADIUS_M) -> dict:
+    if method == "inliers":
+        return _calibrate_inliers(mi, target, radius_m, k, max_queries, gap, seed, progress)
+    trials = place_trials(mi, radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k,
+                          max_queries=max_queries, gap=gap, seed=seed, progress=progress)
+    if len({t["query"] for t in trials}) < 10:
+        raise IndexError_(f"{mi.index_dir}: {len(trials)} calibration trials; need at least 10 queries "
+                          "with stored clouds")
+    try:
+        calibration, summary = fit_calibration(trials, target, seed=seed)
+    except IndexError_ as e:
+        raise IndexError_(f"{mi.index_dir}: {e}") from None
+    calibration.update(radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k)
+    summary = {"calibration": calibration, **summary}
+    log.info("calibration: %s", {key: v for key, v in summary.items() if key != "calibration"})
+    return summary
+
+
+def _calibrate_inliers(mi: MapIndex, target: float, radius_m: float, k: int, max_queries: int, gap: int,
+                       seed: int, progress: bool) -> dict:
+    """The calibration before the model: a logistic of the best candidate's inlier count."""
     trials = revisit_trials(mi, radius_m=radius_m, k=k, max_queries=max_queries, gap=gap, seed=seed,
                             progress=progress)
     scores, correct, mapped = trials["inliers"], trials["correct"], trials["mapped"]

@@ -11,11 +11,12 @@ the answer is ``unknown``, and two strong candidates at different places make it
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from index.confidence import AMBIGUOUS_DISTANCE_M, Scored, candidate_features, confidence
 from index.records import SubmapRecord
 from registration import (
     RegCloud,
@@ -31,7 +32,6 @@ from registration import prepare as prepare_registration
 # map to replace it by its own fit.
 DEFAULT_CALIBRATION: dict[str, Any] = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
                        "target_precision": None, "samples": 0}
-AMBIGUOUS_DISTANCE_M = 10.0  # two verified candidates farther apart than this disagree on the place
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,8 @@ class VerifiedCandidate:
     confidence: float
     metric: bool
     time_ms: float
+    correspondences: int = 0  # mutual feature matches the global step weighed (inlier ratio's denominator)
+    offset_m: float = float("nan")  # |translation| query -> entry, metres (NaN: benchmark-form entry)
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,8 @@ def record_pose(record: SubmapRecord) -> np.ndarray | None:
 
 
 def confidence_of(inliers: int, fitness: float, calibration: dict) -> float:
-    """The calibrated probability that a verified candidate is the right place."""
+    """The one-feature confidence of calibrations made before :mod:`index.confidence`'s model
+    (``a``, ``b``, ``feature``); :func:`index.confidence.confidence` applies either kind."""
     feature = inliers if calibration.get("feature", "inliers") == "inliers" else fitness
     z = calibration["a"] * feature + calibration["b"]
     return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
@@ -131,12 +134,35 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
         pose = base @ transform if base is not None and stored.metric else None
         verified.append(VerifiedCandidate(
             id=cid, rank_before=rank, transform=transform, pose=pose, fitness=float(r.fitness),
-            inliers=int(r.inliers), rmse=float(r.rmse), confidence=confidence_of(r.inliers, r.fitness, cal),
-            metric=stored.metric, time_ms=float(r.time_ms)))
-    verified.sort(key=lambda v: (-v.inliers, -v.fitness, v.rank_before))
-    status, confidence = decide(verified, records_by_id={r.id: r for r in records if r is not None},
-                                threshold=float(cal["threshold"]))
-    return Verdict(status, confidence, verified, (time.perf_counter() - t0) * 1e3)
+            inliers=int(r.inliers), rmse=float(r.rmse), confidence=0.0, metric=stored.metric,
+            time_ms=float(r.time_ms), correspondences=int(r.correspondences),
+            offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan))
+    by_id = {r.id: r for r in records if r is not None}
+    verdict = rescore(verified, by_id, cal)
+    return Verdict(verdict.status, verdict.confidence, verdict.candidates, (time.perf_counter() - t0) * 1e3)
+
+
+def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, SubmapRecord],
+            calibration: dict) -> Verdict:
+    """Confidences, order and status of registered candidates under ``calibration``.
+
+    What :func:`verify` does after registration; separate so that one registration can be
+    judged under several calibrations (the evaluation compares the old fit with the model).
+    """
+    scored = []
+    for v in candidates:
+        rec = records_by_id.get(v.id)
+        scored.append(Scored(inliers=v.inliers, correspondences=v.correspondences, fitness=v.fitness, rmse=v.rmse,
+                             offset_m=v.offset_m, pose=v.pose,
+                             position=(rec.x, rec.y, rec.z) if rec is not None else (math.nan,) * 3))
+    conf = confidence(candidate_features(scored), calibration, inliers=[s.inliers for s in scored],
+                      fitness=[s.fitness for s in scored]) if scored else np.zeros(0)
+    out = [replace(v, confidence=float(c)) for v, c in zip(candidates, conf, strict=True)]
+    # re-ranked by confidence (the model weighs inliers with the other evidence), then inliers;
+    # under the default one-feature (inlier) calibration the order is as it was before the model
+    out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
+    status, best = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
+    return Verdict(status, best, out, 0.0)
 
 
 _BLAS_LIMITED = False

@@ -205,7 +205,9 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                       unmapped_radius: float = UNMAPPED_RADIUS_M,
                       max_queries: int | None = DEFAULT_QUERIES, calibrate_map: bool = True,
                       calibration_queries: int = 100, seed: int = 0, work_dir: str | Path | None = None,
-                      progress: bool = False) -> dict:
+                      progress: bool = False, balanced_queries: int | None = None,
+                      calibration_methods: Sequence[str] = ("logistic",),
+                      index_dir: str | Path | None = None) -> dict:
     """Build a map from part of ``scans``, verify the others' top-``k``, and score (see module doc).
 
     Args:
@@ -215,44 +217,67 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
         calibrate_map: fit the map's confidence on its own revisits (``rpr-index calibrate``);
             where it has too few, the uncalibrated default stays and the report says so.
         work_dir: where the map and its index are written (default: a temporary folder).
+        balanced_queries: instead of ``max_queries`` spread over all query scans, up to this
+            many mapped (a map scan within ``radius``) and as many unmapped (none within
+            ``unmapped_radius``) queries, each evenly spread: precision on unmapped places
+            needs enough of them.
+        calibration_methods: ``rpr-index calibrate`` methods (``logistic``, ``inliers``) fitted
+            one after the other; every query is registered once and judged under each
+            (:func:`index.verification.rescore`), so they compare on the same registrations. The
+            last is the index's and the one ``settings`` reports; ``by_calibration`` has all.
+        index_dir: build the map's index here and keep it; where it already holds an index
+            (of the same split: a previous run's), it is reused as it is and only calibrated.
 
     Returns:
-        ``{"split", "calibration", "settings": {label: figures}, "queries": {label: [records]}}``.
+        ``{"split", "calibration", "settings": {label: figures}, "queries": {label: [records]},
+        "by_calibration": {method: {"calibration", "summary", "settings"}}}``.
     """
     from index import kinds
     from index.build import build_index
     from index.errors import IndexError_
     from index.store import MapIndex
-    from index.verification import verify
+    from index.verification import rescore, verify
 
     if len({s.frame for s in scans}) > 1:
         raise DatasetError(f"the verified evaluation takes one frame at a time, found {len({s.frame for s in scans})} "
                            "(evaluate each sequence of its own frame separately)")
     map_idx, query_idx = split_map(scans, regions, map_runs, map_fraction)
-    if max_queries and len(query_idx) > max_queries:
+    if balanced_queries:
+        query_idx = balanced(scans, map_idx, query_idx, balanced_queries, radius, unmapped_radius)
+    elif max_queries and len(query_idx) > max_queries:
         pick = np.unique(np.round(np.linspace(0, len(query_idx) - 1, max_queries)).astype(int))
         query_idx = [query_idx[i] for i in pick]
     map_scans = [scans[i] for i in map_idx]
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp_name:
         tmp = Path(tmp_name)
         t0 = time.perf_counter()
-        build = build_index(write_map_folder(map_scans, tmp / "map"), tmp / "index", encoder, progress=progress,
-                            prepare_config=prepare_config_for(RotationSetting.parse("none")))
+        where = Path(index_dir) if index_dir is not None else tmp / "index"
+        if (where / "manifest.json").is_file():
+            with MapIndex.open(where, expected_spec=None) as mi:
+                build = {"count": mi.manifest.get("count"), "kind": mi.manifest.get("kind")}
+        else:
+            build = build_index(write_map_folder(map_scans, where.parent / f"{where.name}.map"), where, encoder,
+                                progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none")))
         build_s = time.perf_counter() - t0
         calibration: dict = {"calibrated": False}
+        fitted: dict[str, dict] = {}
         if calibrate_map:
             from index.calibrate import calibrate
 
-            try:
-                # gap: entries of one run this far apart in order count as revisits of each other
-                calibration = calibrate(tmp / "index", max_queries=calibration_queries, k=k, radius_m=radius,
-                                        progress=progress, seed=seed)
-            except IndexError_ as e:
-                calibration = {"calibrated": False, "reason": str(e)}
-                log.warning("calibration skipped: %s", e)
-        with MapIndex.open(tmp / "index", expected_spec=None) as mi:
+            for method in calibration_methods:
+                try:
+                    calibration = calibrate(where, max_queries=calibration_queries, k=k, radius_m=radius,
+                                            progress=progress, seed=seed, method=method,
+                                            unmapped_radius_m=unmapped_radius)
+                except IndexError_ as e:
+                    calibration = {"calibrated": False, "reason": str(e)}
+                    log.warning("calibration (%s) skipped: %s", method, e)
+                fitted[method] = calibration
+        with MapIndex.open(where, expected_spec=None) as mi:
             cal = mi.manifest.get("calibration")
             records = mi.records()
+            rec_by_id = {r.id: r for r in records}
+            judged_under = {m: c.get("calibration") for m, c in fitted.items()}
             by_path = {str(Path(s.path).resolve()): i for i, s in zip(map_idx, map_scans, strict=True)}
             scan_of_id = {r.id: by_path[r.source] for r in records}
             ids = kinds.stored_ids(mi.faiss_index)
@@ -294,6 +319,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                     verdict = verify(mi, points, [int(c) for c in order_ids[:k]], calibration=cal)
                     best = verdict.candidates[0] if verdict.candidates else None
                     right_after = best is not None and bool(near[row_of[int(best.id)]])
+                    sim_of = {int(c): float(sims[row_of[int(c)]]) for c in order_ids} if cloud is not None else {}
                     rec = {"scan": q.key, "mapped": mapped, "unmapped": bool(dist.min() > unmapped_radius),
                            "nearest_map_m": round(float(dist.min()), 2), "opposite": opposite,
                            "right_before_1": any(right[:1]), "right_before_k": any(right[:k]),
@@ -306,6 +332,26 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                            "verify_ms": round(verdict.verify_ms, 2), "candidates": len(verdict.candidates)}
                     if best is not None and best.pose is not None:
                         rec["pose_error_m"], rec["pose_error_deg"] = (round(v, 4) for v in pose_error(best.pose, truth))
+                    rec["evidence"] = _evidence(verdict.candidates, rec_by_id, near, row_of, sim_of)
+                    rec["under"] = {}
+                    for method, c in judged_under.items():
+                        if c is None:
+                            continue
+                        again = rescore(verdict.candidates, rec_by_id, c)
+                        b2 = again.candidates[0] if again.candidates else None
+                        ok = b2 is not None and bool(near[row_of[int(b2.id)]])
+                        under = {"status": again.status, "confidence": round(again.confidence, 6),
+                                 "right_after": ok, "unknown": again.status == "unknown",
+                                 "not_matched": again.status != "matched",
+                                 "matched_right": again.status == "matched" and ok,
+                                 "best_inliers": None if b2 is None else b2.inliers,
+                                 "best_fitness": None if b2 is None else round(b2.fitness, 4)}
+                        if b2 is not None and b2.pose is not None:
+                            under["pose_error_m"], under["pose_error_deg"] = (
+                                round(v, 4) for v in pose_error(b2.pose, truth))
+                        else:
+                            under["pose_error_m"] = under["pose_error_deg"] = None
+                        rec["under"][method] = under
                     rows.append(rec)
                 out_settings[setting.label] = summarise(rows, k)
                 out_queries[setting.label] = rows
@@ -313,7 +359,17 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                 log.info("verified %s: R@1 %s -> %s (R@25 %s), pose %s, matched precision %s, unknown %s, %s ms p50",
                          setting.label, s["recall_at_1_before"], s["recall_at_1_after"], s["recall_at_25_before"],
                          s["pose_error"], s["matched_precision"], s["unmapped_unknown"], s["verify_ms_p50"])
+    by_calibration = {}
+    for method, c in fitted.items():
+        if not c.get("calibration"):
+            continue
+        by_calibration[method] = {
+            "calibration": c["calibration"],
+            "summary": {kk: v for kk, v in c.items() if kk != "calibration"},
+            "settings": {label: summarise([{**q, **q["under"][method]} for q in rows], k)
+                         for label, rows in out_queries.items()}}
     return {
+        "by_calibration": by_calibration,
         "split": {"map_scans": len(map_idx), "query_scans": len(query_idx), "map_runs": sorted({s.run for s in map_scans}),
                   "held_out_regions": list(regions or []), "map_fraction": map_fraction},
         "k": k, "radius_m": radius, "unmapped_radius_m": unmapped_radius, "index_build_s": round(build_s, 1), "index_build": {
@@ -323,6 +379,42 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
         "settings": out_settings,
         "queries": out_queries,
     }
+
+
+def balanced(scans: Sequence[Scan], map_idx: Sequence[int], query_idx: Sequence[int], n: int, radius: float,
+             unmapped_radius: float) -> list[int]:
+    """Up to ``n`` mapped and ``n`` unmapped queries of ``query_idx``, each kind evenly spread."""
+    where = np.array([scans[i].position for i in map_idx])
+    nearest = np.array([np.linalg.norm(where - scans[q].position, axis=1).min() for q in query_idx])
+
+    def spread(xs: list[int]) -> list[int]:
+        if len(xs) <= n:
+            return xs
+        return [xs[i] for i in np.unique(np.round(np.linspace(0, len(xs) - 1, n)).astype(int))]
+
+    mapped = [q for q, d in zip(query_idx, nearest, strict=True) if d <= radius]
+    unmapped = [q for q, d in zip(query_idx, nearest, strict=True) if d > unmapped_radius]
+    return sorted(spread(mapped) + spread(unmapped))
+
+
+def _xyz(record) -> tuple[float, float, float]:
+    return (math.nan, math.nan, math.nan) if record is None else (record.x, record.y, record.z)
+
+
+def _evidence(candidates, records_by_id: dict, near: np.ndarray, row_of: dict, sim_of: dict) -> list[dict]:
+    """Per verified candidate (best first): what the confidence weighs, and whether it is right."""
+    from index.confidence import FEATURES, Scored, candidate_features
+
+    scored = [Scored(inliers=c.inliers, correspondences=c.correspondences, fitness=c.fitness, rmse=c.rmse,
+                     offset_m=c.offset_m, pose=c.pose,
+                     position=_xyz(records_by_id.get(c.id)))
+              for c in candidates]
+    feats = candidate_features(scored)
+    return [{"id": int(c.id), "rank_before": c.rank_before + 1, "right": bool(near[row_of[int(c.id)]]),
+             "similarity": None if sim_of.get(int(c.id)) is None else round(sim_of[int(c.id)], 4),
+             "confidence": round(c.confidence, 6), "inliers": c.inliers, "correspondences": c.correspondences,
+             **{name: round(float(v), 4) for name, v in zip(FEATURES, f, strict=True)}}
+            for c, f in zip(candidates, feats, strict=True)]
 
 
 def markdown(results: dict) -> str:
@@ -337,8 +429,7 @@ def markdown(results: dict) -> str:
                   + f"; {sp['query_scans']} queries; top-{r['k']} verified; right within {r['radius_m']:g} m, "
                   f"unmapped beyond {r.get('unmapped_radius_m', 25):g} m; "
                   f"calibrated: {bool(cal.get('calibrated'))}"
-                  + (f" (threshold {cal.get('threshold'):.3f}, {cal.get('inlier_threshold')} inliers)"
-                     if cal.get("calibrated") else " (default logistic of the inlier count)"), "",
+                  + _calibration_text(cal), "",
                   f"| rotation | mapped / unmapped / between | R@1 before | R@{r['k']} before | R@25 before | R@1 after | "
                   "pose err. median m / deg | p95 m / deg | opposite n, median / p95 m | matched precision | "
                   "matched recall | unmapped unknown | F1max | verify ms p50 / p95 |",
@@ -354,7 +445,39 @@ def markdown(results: dict) -> str:
                 f"{_c(s['matched_recall'])} | {_c(s['unmapped_unknown'])} | {s['f1max']:.3f} | "
                 f"{_c(s['verify_ms_p50'], 0)} / {_c(s['verify_ms_p95'], 0)} |")
         lines.append("")
+        compared = r.get("by_calibration") or {}
+        if compared:
+            lines += ["The same registrations judged under each calibration (`rpr-index calibrate --method`; "
+                      "`inliers`: a logistic of the inlier count, `logistic`: the feature model; the figures on "
+                      "the map's own trials are out of fold):", "",
+                      "| calibration | threshold | on its own trials: precision / unknown | rotation | R@1 after | "
+                      "R@25 before | matched | matched precision | matched recall | unmapped unknown | "
+                      "pose err. median m / deg |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|"]
+            for method, c in compared.items():
+                own = c.get("summary") or {}
+                for label, s in c["settings"].items():
+                    e = s["pose_error"]
+                    lines.append(
+                        f"| {method} | {c['calibration'].get('threshold', float('nan')):.3f} | "
+                        f"{_c(_pc(own.get('precision_matched')))} / {_c(_pc(own.get('unmapped_unknown')))} | {label} | "
+                        f"{_c(s['recall_at_1_after'])} | {_c(s['recall_at_25_before'])} | {s['matched']} | "
+                        f"{_c(s['matched_precision'])} | {_c(s['matched_recall'])} | {_c(s['unmapped_unknown'])} | "
+                        f"{_c(e['median_m'], 3)} / {_c(e['median_deg'], 2)} |")
+            lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _calibration_text(cal: dict) -> str:
+    if not cal.get("calibrated"):
+        return " (default logistic of the inlier count)"
+    if cal.get("model") == "logistic":
+        return f" (threshold {cal['threshold']:.3f} on a logistic of {', '.join(cal['features'])})"
+    return f" (threshold {cal.get('threshold'):.3f}, {cal.get('inlier_threshold')} inliers)"
+
+
+def _pc(v: float | None) -> float | None:
+    return None if v is None else 100.0 * v
 
 
 def _c(v, digits: int = 1) -> str:
