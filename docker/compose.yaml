@@ -23,6 +23,9 @@ services:
       # encoder workers default to the cores the container may use (affinity, capped by its CPU quota)
       RPR_ENCODE_WORKERS: ${RPR_ENCODE_WORKERS:-}
       RPR_TORCH_THREADS: ${RPR_TORCH_THREADS:-1}
+      # server processes sharing port 8000 (service/replicas.py); each reloads an index that
+      # `docker compose run --rm index` rebuilt, one replica at a time; GET /ready names the replica
+      RPR_REPLICAS: ${RPR_REPLICAS:-1}
     ports:
       - "${RPR_PORT:-8000}:8000"
     volumes:

@@ -16,7 +16,7 @@ import logging
 import shutil
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
@@ -75,7 +75,8 @@ def work_dir_for(out_dir: Path) -> Path:
 
 def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, *, kind: str = "auto",
                 batch_size: int = 16, workers: int = 2, progress: bool = True, fmt: str | None = None,
-                prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None) -> dict:
+                prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None,
+                encode: Callable[..., tuple[np.ndarray, list[StoredCloud | None], dict]] | None = None) -> dict:
     """Encode every scan of ``map_dir`` and write a complete index to ``out_dir``.
 
     Args:
@@ -90,6 +91,9 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         prepare_config: preprocessing of raw scans (benchmark-form clouds pass through).
         resume: reuse batches encoded by an interrupted build of the same ``out_dir``.
         drive_options: ``index.drives.DriveOptions`` for a bag or a scan folder with a trajectory.
+        encode: what encodes the items, with the signature and result of :func:`encode_items`
+            (the default); ``index.distributed`` plugs its Ray encoder in here, so listing the
+            map, the work directory, the FAISS index and the atomic commit stay this function's.
 
     Returns:
         A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput,
@@ -103,9 +107,9 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         prepare_config = prepare_config or PrepareConfig()
         chosen, reason = kinds.choose_kind(kind, len(items))
         log.info("index kind %s (%s)", chosen, reason)
-        descriptors, stored, stats = encode_items(items, encoder, work_dir_for(out_dir), batch_size=batch_size,
-                                                  workers=workers, progress=progress,
-                                                  prepare_config=prepare_config, resume=resume)
+        descriptors, stored, stats = (encode or encode_items)(
+            items, encoder, work_dir_for(out_dir), batch_size=batch_size, workers=workers,
+            progress=progress, prepare_config=prepare_config, resume=resume)
         items = kept_items(items, stats, map_dir)
         ids = np.arange(len(items), dtype=np.int64)
         clouds = CloudWriter()
@@ -364,14 +368,18 @@ def load_cloud(item: MapItem, config: PrepareConfig) -> np.ndarray:
     return prepare(read_scan(item.path, item.fmt), config)
 
 
-def load_entry(item: MapItem, config: PrepareConfig) -> tuple[np.ndarray | None, StoredCloud | None]:
+def load_entry(item: MapItem, config: PrepareConfig,
+               data: bytes | None = None) -> tuple[np.ndarray | None, StoredCloud | None]:
     """One scan's network input and its registration cloud (None when too sparse to register).
+
+    ``data``: the file's bytes, read elsewhere (a Ray worker gets them from the driver);
+    default: read ``item.path``.
 
     A scan with too few points left after preprocessing (a narrow-view sensor facing a wall, a
     keyframe in an open field) gives ``(None, None)``: the build leaves it out and says so,
     instead of failing a whole map for one frame. Unreadable files still raise.
     """
-    points = read_scan(item.path, item.fmt)
+    points = read_scan(item.path if data is None else data, item.fmt)
     try:
         cloud = prepare(points, config)
     except PointCountError as e:

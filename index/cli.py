@@ -75,8 +75,18 @@ def _parser() -> argparse.ArgumentParser:
                    help="the LiDAR the scans come from, for their preprocessing (hdl64e, vlp16, hdl32e, "
                         "os1-128, os0-64, livox; ':handheld' for any orientation); default: hdl64e on a "
                         "vehicle. Queries are prepared the same way (the manifest keeps it)")
-    b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf"), default="auto",
-                   help="auto (default): flat (exact) up to 200k submaps, IVF beyond")
+    b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf", "ivfpq"), default="auto",
+                   help="auto (default): flat (exact) up to 200k submaps, IVF up to 2M, IVF-PQ with exact "
+                        "re-ranking from a memory-mapped float16 copy beyond")
+    b.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                   help="encode on a Ray cluster (rpr[ray]): auto (RAY_ADDRESS, a cluster started here "
+                        "with `ray start`, else a local one) or the head's HOST:PORT / ray://HOST:PORT; "
+                        "this process lists the map and writes the same index a local build would")
+    b.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="with --ray: encoder actors, one CPU each (default: the cluster's CPUs)")
+    b.add_argument("--ray-retries", type=int, default=3, metavar="N",
+                   help="with --ray: worker deaths tolerated before the build stops (default 3; "
+                        "finished chunks are kept for a resume)")
     encoding_args(b)
 
     a = sub.add_parser("add", help="append the scans of another map folder")
@@ -116,6 +126,9 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--radius", type=float, default=5.0, help="a right answer is within this many metres (default 5)")
     c.add_argument("--queries", type=int, default=200, help="map entries used as queries (default 200)")
     c.add_argument("-k", type=int, default=10, help="candidates verified per query (default 10)")
+    c.add_argument("--method", choices=("logistic", "inliers"), default="logistic",
+                   help="logistic: a model over registration features, with held-out-place trials (default); "
+                        "inliers: the earlier logistic of the inlier count")
     c.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     c.add_argument("--json", action="store_true")
 
@@ -190,10 +203,25 @@ def _build(args) -> int:
     from model.sensors import prepare_config
 
     config = prepare_config(args.sensor) if args.sensor else None  # ConfigError (exit 8) names the known ones
-    encoder = _encoder_for_building(args)
-    s = build_index(args.map_dir, args.out, encoder, kind=args.kind, batch_size=args.batch_size,
-                    workers=args.workers, progress=not args.no_progress, fmt=args.format,
-                    resume=not args.no_resume, drive_options=_drive_options(args), prepare_config=config)
+    if args.ray is None and (args.ray_workers is not None or args.ray_retries != 3):
+        from model.errors import ConfigError
+
+        raise ConfigError("--ray-workers and --ray-retries need --ray auto|ADDRESS")
+    options = dict(kind=args.kind, batch_size=args.batch_size, workers=args.workers,
+                   progress=not args.no_progress, fmt=args.format, resume=not args.no_resume,
+                   drive_options=_drive_options(args), prepare_config=config)
+    if args.ray is not None:  # only here is Ray imported (index.distributed)
+        from index.distributed import EncoderFactory, build_index_on_ray, import_ray
+
+        import_ray()  # the install hint before the encoder is loaded
+        encoder = load_encoder(args.weights)
+        factory = EncoderFactory.for_weights(args.weights, chunk=int(getattr(encoder, "chunk", 2)))
+        s = build_index_on_ray(args.map_dir, args.out, encoder, address=args.ray, factory=factory,
+                               ray_workers=args.ray_workers, retries=args.ray_retries, **options)
+        print(f"encoded on Ray: {s['ray_workers']} workers, {s['ray_worker_deaths']} died and were replaced")
+    else:
+        encoder = _encoder_for_building(args)
+        s = build_index(args.map_dir, args.out, encoder, **options)
     _print_drive(s.get("drive"))
     print(f"index kind: {s['kind']} ({s['kind_reason']})")
     print(f"built {s['index_dir']}: {s['count']} submaps ({s['layout']} layout), id {s['index_id']}")
@@ -375,15 +403,16 @@ def _calibrate(args) -> int:
     from index.calibrate import calibrate
 
     summary = calibrate(args.index_dir, target_precision=args.target_precision, radius_m=args.radius,
-                        k=args.k, max_queries=args.queries, progress=not args.no_progress)
+                        k=args.k, max_queries=args.queries, progress=not args.no_progress, method=args.method)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
     cal = summary["calibration"]
     print(f"calibrated {args.index_dir} on {summary['queries']} of its own revisits "
           f"({summary['correct_at_1']} right at rank 1 after verification)")
-    print(f"  threshold: confidence {cal['threshold']:.3f} (>= {cal['inlier_threshold']:.0f} inliers) "
-          f"for precision {cal['target_precision']}")
+    basis = (f">= {cal['inlier_threshold']:.0f} inliers" if cal.get("inlier_threshold") is not None
+             else f"a logistic of {', '.join(cal.get('features', []))}")
+    print(f"  threshold: confidence {cal['threshold']:.3f} ({basis}) for precision {cal['target_precision']}")
     print(f"  matched answers: precision {summary['precision_matched']}, recall {summary['recall_matched']}")
     if summary["unmapped_queries"]:
         print(f"  queries of places the map lacks: {summary['unmapped_queries']}, "

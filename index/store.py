@@ -80,7 +80,7 @@ class MapIndex:
         for name in (FAISS_FILE, METADATA_FILE):
             if name not in manifest["files"]:
                 raise IndexCorruptError(f"{index_dir}: manifest lists no {name}, expected it among its files")
-        index = _read_faiss(index_dir / FAISS_FILE, mmap)
+        index = _read_faiss(index_dir / FAISS_FILE, mmap, manifest["kind"])
         spec = DescriptorSpec.from_dict(manifest["spec"])
         if index.d != spec.dim:
             raise IndexCorruptError(f"{index_dir}: FAISS index has dimension {index.d}, the manifest says {spec.dim}")
@@ -166,7 +166,8 @@ class MapIndex:
             return np.zeros((0, k), np.float32), np.zeros((0, k), np.int64)
         if self.faiss_index.ntotal == 0:
             return np.full((len(q), k), -np.inf, np.float32), np.full((len(q), k), -1, np.int64)
-        scores, ids = self.faiss_index.search(q, k)
+        # ivfpq re-ranks a fixed number of candidates whatever k (kinds.search_params)
+        scores, ids = self.faiss_index.search(q, k, params=kinds.search_params(self.kind, self.manifest["params"], k))
         scores[ids < 0] = -np.inf
         return scores, ids.astype(np.int64, copy=False)
 
@@ -226,14 +227,15 @@ def set_search_threads(n: int) -> None:
     faiss.omp_set_num_threads(int(n))
 
 
-def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
-    flags = faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY if mmap else 0
+def _read_faiss(path: Path, mmap: bool, kind: str = "flat") -> faiss.Index:
+    # each kind maps what it can leave on disk (ivfpq: its float16 re-ranking copy; see kinds.read_flags)
+    flags = kinds.read_flags(kind) if mmap else 0
     try:
         index = faiss.read_index(str(path), flags)
     except RuntimeError as e:
         if mmap:  # not every index type can be memory-mapped; a plain read tells real corruption apart
             log.debug("memory-mapping %s failed (%s); reading it whole", path, e)
-            return _read_faiss(path, mmap=False)
+            return _read_faiss(path, mmap=False, kind=kind)
         raise IndexCorruptError(f"{path}: not a readable FAISS index ({str(e).splitlines()[0][:200]})") from None
     if not isinstance(index, faiss.IndexIDMap2):
         raise IndexCorruptError(f"{path}: expected a FAISS IndexIDMap2, found {type(index).__name__}")

@@ -29,19 +29,20 @@ from service.settings import ServiceSettings
 __all__ = ["create_app"]
 
 
-def create_app(settings: ServiceSettings, *, encoder: Any = None) -> FastAPI:
+def create_app(settings: ServiceSettings, *, encoder: Any = None, replica: str | None = None) -> FastAPI:
     """Build the application.
 
     Args:
         settings: validated settings; paths are checked when the lifespan starts.
         encoder: an already loaded ``Encoder`` to use instead of loading ``settings.weights``
             (tests and the benchmark share one this way).
+        replica: which replica this is ("i/N", under ``rpr-serve --replicas``), for ``/ready``.
 
     Returns:
         The FastAPI app; run it with uvicorn, or ``with TestClient(app)`` so the lifespan runs.
         Its runtime is ``app.state.runtime``.
     """
-    rt = Runtime(settings=settings, metrics=Metrics())
+    rt = Runtime(settings=settings, metrics=Metrics(), replica=replica)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -25,6 +25,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--torch-threads", type=int,
                    help="torch threads per encoder call (RPR_TORCH_THREADS, default 1); "
                         "--encode-workers 1 --torch-threads 2 answers a lone request soonest")
+    p.add_argument("--replicas", type=int,
+                   help="server processes sharing the address (RPR_REPLICAS, default 1); each watches "
+                        "the index folder and reloads a rebuilt index, one replica at a time")
+    p.add_argument("--watch-index", type=float, dest="watch_index_s", metavar="SECONDS",
+                   help="poll the index folder this often and reload a rebuilt index (RPR_WATCH_INDEX_S; "
+                        "default 2 with --replicas, else off)")
     p.add_argument("--check", action="store_true",
                    help="load the encoder and the index, report, and exit (0 when they fit)")
     return p
@@ -49,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = load_settings(args.settings, index_dir=args.index_dir, weights=args.weights,
                                  host=args.host, port=args.port, encode_workers=args.encode_workers,
-                                 torch_threads=args.torch_threads)
+                                 torch_threads=args.torch_threads, replicas=args.replicas,
+                                 watch_index_s=args.watch_index_s)
         configure_logging(settings.log_level, settings.log_json)
         settings.check_paths()
         if args.check:
@@ -57,6 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     except RprError as exc:
         print(f"rpr-serve: {exc.code}: {exc}", file=sys.stderr)
         return exit_code(exc)
+
+    if settings.replicas > 1:
+        from service.replicas import serve_replicas
+
+        return serve_replicas(settings, settings.replicas)
 
     import uvicorn
 

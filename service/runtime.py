@@ -13,6 +13,7 @@ requests in flight finish on the old one. The old index is closed once its last 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import contextvars
 import logging
 import threading
@@ -148,6 +149,9 @@ class Runtime:
     encode_pool: ThreadPoolExecutor | None = None  # the encoder's workers: all torch work runs here
     weights_source: str | None = None
     reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    replica: str | None = None  # "i/N" under rpr-serve --replicas (GET /ready says it)
+    index_on_disk: str | None = None  # the index_id in index_dir when watched (service.replicas)
+    _watcher: asyncio.Task | None = field(default=None, repr=False)
     _slot: _IndexSlot | None = field(default=None, repr=False)
 
     @property
@@ -237,6 +241,11 @@ class Runtime:
             self.metrics.queue_depth.set_function(lambda: self.batcher.depth if self.batcher else 0)
             self.metrics.encoders_busy.set_function(lambda: self.batcher.busy if self.batcher else 0)
             await self.batcher.start()
+            if s.watch_index_s:  # a rebuilt index folder is reloaded (service.replicas)
+                from service.replicas import manifest_index_id, watch_index
+
+                self.index_on_disk = manifest_index_id(s.index_dir)  # /ready has it from the start
+                self._watcher = asyncio.create_task(watch_index(self, s.watch_index_s))
             index = self.index
             assert index is not None
             log.info("ready", extra={"index_dir": str(s.index_dir), "index_id": index.index_id,
@@ -253,6 +262,11 @@ class Runtime:
 
     async def stop(self) -> None:
         """Stop the batcher (calls in flight finish; what is queued gets 503), release the threads."""
+        if self._watcher is not None:
+            self._watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._watcher
+            self._watcher = None
         try:
             if self.batcher is not None:
                 await self.batcher.stop()

@@ -151,6 +151,9 @@ class Ready(BaseModel):
     weights_source: str | None = Field(None, description="`seeded-init:SEED`, or `sha256:DIGEST` for "
                                        "a checkpoint (named by its digest, never by its path)")
     index_id: str | None = None
+    replica: str | None = Field(None, description="which replica answered (`i/N`) under `rpr-serve --replicas`")
+    index_on_disk: str | None = Field(None, description="the index id in the watched index folder; "
+                                      "differs from index_id while a reload is pending or if it failed")
 
 
 class Reloaded(BaseModel):

@@ -100,6 +100,13 @@ class ServiceSettings(BaseSettings):
     admin_key: SecretStr | None = Field(None, description="enables POST /admin/reload")
     reload_root: Path | None = Field(None, description="the folder /admin/reload may open indexes "
                                      "under; default: the folder holding index_dir")
+    replicas: int = Field(1, ge=1, le=64, description="server processes on one address (rpr-serve "
+                          "--replicas; see service/replicas.py): each is the whole service")
+    watch_index_s: float | None = Field(None, ge=0.1, le=3600, description="poll index_dir's manifest "
+                                        "this often and reload a rebuilt index (one replica at a time); "
+                                        "default: 2 s with replicas, off for one server")
+    reload_lock: Path | None = Field(None, description="the file replicas lock in turn to reload "
+                                     "(set by the supervisor of --replicas)")
     log_level: str = "INFO"
     log_json: bool = True
     # NoDecode: RPR_CORS_ORIGINS is a comma-separated list, not JSON (see _origins)

@@ -34,7 +34,8 @@ async def ready(rt: RuntimeDep) -> JSONResponse:
     digest = getattr(rt.encoder, "weights_digest", None)
     body = Ready(ready=rt.ready, encoder=rt.encoder is not None, index=index is not None,
                  weights_digest=digest, weights_source=weights_name(rt.weights_source, digest),
-                 index_id=getattr(index, "index_id", None))
+                 index_id=getattr(index, "index_id", None), replica=rt.replica,
+                 index_on_disk=rt.index_on_disk)
     return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
 
 
