@@ -218,7 +218,8 @@ def _build(args) -> int:
         factory = EncoderFactory.for_weights(args.weights, chunk=int(getattr(encoder, "chunk", 2)))
         s = build_index_on_ray(args.map_dir, args.out, encoder, address=args.ray, factory=factory,
                                ray_workers=args.ray_workers, retries=args.ray_retries, **options)
-        print(f"encoded on Ray: {s['ray_workers']} workers, {s['ray_worker_deaths']} died and were replaced")
+        print(f"encoded on Ray: {s['ray_workers']} workers did the work, {s['ray_worker_deaths']} died and "
+              "were replaced")
     else:
         encoder = _encoder_for_building(args)
         s = build_index(args.map_dir, args.out, encoder, **options)

@@ -406,7 +406,8 @@ class RayEncoder:
             "encoder_submaps_per_s": round(len(todo) / encode_s, 2) if todo and encode_s > 0 else None,
             # the workers' share of their time in the encoder, summed over workers: ~1 per busy worker
             "encoder_busy": round(encode_s / wall, 3) if wall > 0 and todo else None,
-            "ray_workers": len(self.pids), "ray_worker_deaths": len(self.deaths),
+            "ray_workers": len(self.pids),  # the workers that did work (one ready early may do it all)
+            "ray_worker_deaths": len(self.deaths),
             # the workers' start (Ray scheduling, imports, loading the encoder), and the rate after it
             "ray_start_s": round(first_ready - t0, 3) if first_ready else None,
             "ray_submaps_per_s": (round(len(todo) / (t0 + wall - first_ready), 2)

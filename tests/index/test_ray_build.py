@@ -133,7 +133,8 @@ def test_ray_build_equals_the_local_build(cluster, histogram_map, tmp_path):
     remote = RayEncoder(HistogramEncoder, workers=2)
     s = build_index_on_ray(histogram_map, tmp_path / "ray", HistogramEncoder(), ray_encoder=remote,
                            batch_size=5, progress=False)
-    assert s["count"] == local["count"] == 18 and s["ray_workers"] == 2 and s["ray_worker_deaths"] == 0
+    # ray_workers counts the workers that did work: a worker ready first may take every chunk
+    assert s["count"] == local["count"] == 18 and 1 <= s["ray_workers"] <= 2 and s["ray_worker_deaths"] == 0
     assert s["index_id"] == local["index_id"] == _index_id(tmp_path / "ray")
     assert not work_dir_for(tmp_path / "ray").exists()
 
