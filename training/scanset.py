@@ -338,7 +338,7 @@ class ScanTrainingSet:
         return clouds, self.scans.neighbourhoods(items)
 
 
-def scan_recall(model, root: str | Path, radius: float = 5.0, variant: int = 0, batch: int = 16) -> dict:
+def scan_recall(model, root: str | Path | ScanSet, radius: float = 5.0, variant: int = 0, batch: int = 16) -> dict:
     """Revisit recall@1 of a model on a scan set: each scan searches the scans of *other runs* of its
     frame and profile; a hit is the nearest descriptor within ``radius`` metres (3D).
 
@@ -347,7 +347,7 @@ def scan_recall(model, root: str | Path, radius: float = 5.0, variant: int = 0, 
     """
     import torch
 
-    ss = ScanSet.open(root)
+    ss = root if isinstance(root, ScanSet) else ScanSet.open(root)
     usable = np.flatnonzero(ss.valid[:, variant])
     was_training = model.training
     model.eval()

@@ -396,9 +396,10 @@ def validate(model: torch.nn.Module, val_dir: str | Path, settings: tuple[str, .
 def validate_scans(model: torch.nn.Module, val_dir: str | Path) -> dict:
     """Revisit recall@1 within 5 m on a held-out scan set, as taken (``none``) and rotated with
     gravity unknown (``so3``, where the set has that variant); ``score`` is their mean."""
-    out: dict = {"none": scan_recall(model, val_dir, variant=0)}
-    if ScanSet.open(val_dir).variants > 1:
-        out["so3"] = scan_recall(model, val_dir, variant=1)
+    scans = ScanSet.open(val_dir)  # opened once for both settings
+    out: dict = {"none": scan_recall(model, scans, variant=0)}
+    if scans.variants > 1:
+        out["so3"] = scan_recall(model, scans, variant=1)
     out["score"] = float(np.mean([v["recall_at_1"] for v in out.values()]))
     return out
 
