@@ -161,6 +161,8 @@ def run_revisit(args: argparse.Namespace) -> dict:
     modes = _split(args.revisit_modes)
     if not radii or any(r <= 0 for r in radii) or args.gap < 0:
         raise ConfigError(f"expected positive --radius and --gap >= 0, found {radii} and {args.gap}")
+    if args.rerank < 0:
+        raise ConfigError(f"--rerank takes the number of candidates to re-order (0: off), found {args.rerank}")
     if any(m not in revisit.MODES for m in modes) or not modes:
         raise ConfigError(f"--revisit-modes takes {', '.join(revisit.MODES)}, found {args.revisit_modes}")
     sources = [p for p in (args.data, args.kitti) if p is not None]
@@ -169,6 +171,7 @@ def run_revisit(args: argparse.Namespace) -> dict:
     progress = args.verbose or sys.stderr.isatty()
     methods = [build_method(m, _weights_for(args, m, models), args.tag) for m in models]
     methods += [build_method("rprnet", w, Path(w).stem) for w in args.extra_weights]
+    families = models + ["rprnet"] * len(args.extra_weights)
     out: dict = {"protocol": {"name": "revisit", "gap_s": args.gap, "radii_m": radii, "modes": modes,
                               "rotations": rotations, "seed": args.seed, "max_scans_per_run": args.max_scans},
                  "models": {m.name: m.info for m in methods}, "datasets": {}}
@@ -186,7 +189,9 @@ def run_revisit(args: argparse.Namespace) -> dict:
             _write_revisit(out, args.out, radii)
 
         result = revisit.evaluate_revisits(methods, data, rotations, seed=args.seed, progress=progress,
-                                           on_setting=keep)
+                                           on_setting=keep, rerank=args.rerank,
+                                           rerank_methods=[m.name for m, family in zip(methods, families, strict=True)
+                                                           if args.rerank_baselines or family == "rprnet"])
         keep(result)
         if args.verify:
             from model.encoder import Encoder, default_workers
@@ -198,18 +203,18 @@ def run_revisit(args: argparse.Namespace) -> dict:
             map_runs = _split(args.map_runs) if args.map_runs else None
             # one map per frame (places of different sequences never mix), of one sensor: the
             # one named, else each frame's first
-            if args.verify_profile and args.verify_profile not in data.profiles:
-                raise ConfigError(f"--verify-profile {args.verify_profile!r} is not among {', '.join(data.profiles)}")
+            every_profile = args.verify_profile == "all"
+            if args.verify_profile and not every_profile and args.verify_profile not in data.profiles:
+                raise ConfigError(f"--verify-profile {args.verify_profile!r} is not among "
+                                  f"{', '.join(data.profiles)} (or 'all')")
             frames = sorted({s.frame for s in every})
-            for frame in frames:
-                profiles = sorted({s.profile for s in every if s.frame == frame})
-                profile = args.verify_profile or profiles[0]
-                if profile not in profiles:
-                    continue
+            for frame, profile in _verify_groups(every, frames, args.verify_profile):
                 # the map keeps every scan (--max-scans thins the revisit protocol only); the
                 # queries are thinned by --verify-queries
                 group = [s for s in every if s.frame == frame and s.profile == profile]
                 label = name if len(frames) == 1 else f"{name}/{group[0].run if len({s.run for s in group}) == 1 else frame}"
+                if every_profile:
+                    label = f"{label}/{profile}"
                 verified["datasets"][label] = verified_eval.evaluate_verified(
                     group, enc, settings=rotations, regions=meta.get("test_regions") or [], map_runs=map_runs,
                     map_fraction=args.map_fraction, k=args.verify_k, radius=radii[0],
@@ -224,6 +229,17 @@ def run_revisit(args: argparse.Namespace) -> dict:
         verified_eval.plot_pr(verified, args.out / "verified-pr.png")
         out["verified"] = verified
     return out
+
+
+def _verify_groups(scans: list, frames: list, wanted: str | None) -> list[tuple]:
+    """(frame, profile) pairs the verified evaluation maps: per frame, the profile named, every
+    profile (``"all"``: one map per sensor, never mixed), or the frame's first profile."""
+    groups = []
+    for frame in frames:
+        profiles = sorted({s.profile for s in scans if s.frame == frame})
+        chosen = profiles if wanted == "all" else [wanted or profiles[0]]
+        groups += [(frame, p) for p in chosen if p in profiles]
+    return groups
 
 
 def _write_revisit(out: dict, folder: Path, radii: list[float]) -> None:
@@ -287,6 +303,11 @@ def parser() -> argparse.ArgumentParser:
                         "(default within,across)")
     r.add_argument("--max-scans", type=int, default=None,
                    help="at most this many scans per run, evenly spread in time (default all)")
+    r.add_argument("--rerank", type=int, default=0, metavar="K",
+                   help="also rows '<model>+reg': each query's top K re-ordered by registration onto the "
+                        "query, as the service's verify=true does (default 0: off; 10 is the service's k)")
+    r.add_argument("--rerank-baselines", action="store_true",
+                   help="with --rerank, re-rank Scan Context's and PointNetVLAD's answers too (default RPR-Net only)")
     r.add_argument("--verify", action="store_true",
                    help="also the verified evaluation: build a map with rpr-index, re-rank each query's "
                         "top-k by registration, report R@1 before/after, pose error, matched/unknown, time")
@@ -304,7 +325,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--cross-sensor", action="store_true",
                    help="let a query match scans of other sensor profiles (default: its own profile only)")
     r.add_argument("--verify-profile", default=None,
-                   help="the sensor profile whose scans make the verified map and queries (default the first)")
+                   help="the sensor profile whose scans make the verified map and queries (default the first; "
+                        "'all': one map and query set per profile)")
     r.add_argument("--calibration-queries", type=int, default=60,
                    help="map entries rpr-index calibrate uses as queries (default 60)")
     r.add_argument("--no-calibrate", action="store_true",

@@ -480,12 +480,16 @@ def revisit_data(name: str, scans: list[Scan], gap: float = DEFAULT_GAP_S, modes
 def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[str], seed: int = 0,
                       progress: bool = False,
                       on_prepared: Callable[[RotationSetting, list[np.ndarray | None]], None] | None = None,
-                      on_setting: Callable[[dict], None] | None = None) -> dict:
+                      on_setting: Callable[[dict], None] | None = None,
+                      rerank: int = 0, rerank_methods: Sequence[str] | None = None) -> dict:
     """Every method under every rotation on one source: ``{"rows": [...], "failures": {...}}``.
 
     Each row: dataset, profile (``all`` and each profile), model, rotation, and the figures of
     :func:`score_revisits` for each radius. ``on_prepared`` sees each setting's prepared clouds;
     ``on_setting`` the results so far after each setting (to write a report a long run keeps).
+    ``rerank`` > 0 adds, for each method named in ``rerank_methods`` (default: all), a row
+    ``<name>+reg`` whose top ``rerank`` are re-ordered by registration
+    (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``).
     """
     rows, failures, timings = [], {}, {}
     for text in settings:
@@ -504,18 +508,35 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
             found, top1 = search_candidates(method, desc, valid, data.candidates)
             seconds = time.perf_counter() - t0
             timings[f"{method.name}/{setting.label}"] = round(seconds, 2)
-            for profile in ["all", *data.profiles] if len(data.profiles) > 1 else ["all"]:
-                subset = None if profile == "all" else np.array([s.profile == profile for s in data.scans])
-                row = {"dataset": data.name, "profile": profile if len(data.profiles) > 1 else data.profiles[0],
-                       "model": method.name, "rotation": setting.label,
-                       "radii": {f"{r:g}": score_revisits(found, top1, t, subset) for r, t in data.truths.items()}}
-                rows.append(row)
-                r5 = next(iter(row["radii"].values()))
-                log.info("%s %s %s %s: R@1 %s (%d queries), F1max %.3f", data.name, row["profile"], method.name,
-                         setting.label, r5["recall_at_1"], r5["n_queries"], r5["f1max"])
+            answers = [(method.name, found, top1)]
+            if rerank > 0 and (rerank_methods is None or method.name in rerank_methods):
+                from training.revisit_rerank import rerank_by_registration
+
+                t0 = time.perf_counter()
+                reordered, score = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress)
+                timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
+                answers.append((f"{method.name}+reg", reordered, score))
+            for name, found, top1 in answers:
+                rows += _score_rows(data, name, setting, found, top1)
         if on_setting is not None:
             on_setting({"rows": rows, "prepare_failures": failures, "seconds": timings})
     return {"rows": rows, "prepare_failures": failures, "seconds": timings}
+
+
+def _score_rows(data: RevisitData, name: str, setting: RotationSetting, found: list[np.ndarray],
+                top1: np.ndarray) -> list[dict]:
+    """One row per profile (``all`` first where there are several) of one answer list."""
+    rows = []
+    for profile in ["all", *data.profiles] if len(data.profiles) > 1 else ["all"]:
+        subset = None if profile == "all" else np.array([s.profile == profile for s in data.scans])
+        row = {"dataset": data.name, "profile": profile if len(data.profiles) > 1 else data.profiles[0],
+               "model": name, "rotation": setting.label,
+               "radii": {f"{r:g}": score_revisits(found, top1, t, subset) for r, t in data.truths.items()}}
+        rows.append(row)
+        r5 = next(iter(row["radii"].values()))
+        log.info("%s %s %s %s: R@1 %s (%d queries), F1max %.3f", data.name, row["profile"], name,
+                 setting.label, r5["recall_at_1"], r5["n_queries"], r5["f1max"])
+    return rows
 
 
 def summary(data: RevisitData) -> dict:

@@ -219,3 +219,50 @@ def test_cli_verify_writes_the_verified_report(toy, tmp_path):
     assert report["split"]["map_runs"] == ["run00"] and report["profile"] == "toy64"
     assert report["settings"]["none"]["n_queries"] == 4 and len(report["queries"]["none"]) == 4
     assert "| none |" in (out / "verified.md").read_text() and (out / "verified-pr.png").is_file()
+
+
+def test_verify_groups_map_one_profile_or_each_profile_apart():
+    from training.evaluate_cli import _verify_groups
+
+    scans = _scans([(0, 0, 0)] * 4, profiles=["vlp16", "hdl64e", "hdl64e", "livox"],
+                   frames=["f", "f", "g", "g"])
+    assert _verify_groups(scans, ["f", "g"], None) == [("f", "hdl64e"), ("g", "hdl64e")]
+    assert _verify_groups(scans, ["f", "g"], "vlp16") == [("f", "vlp16")]
+    assert _verify_groups(scans, ["f", "g"], "all") == [("f", "hdl64e"), ("f", "vlp16"),
+                                                        ("g", "hdl64e"), ("g", "livox")]
+
+
+def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_first(toy):
+    """A list whose true match sits at rank 3 behind two far-away scans: registration puts it
+    first; the ranks beyond k keep their order; a bad k is refused."""
+    from training.revisit_rerank import rerank_by_registration
+
+    scans = load_scans(toy)
+    runs = [s.run for s in scans]
+    q = runs.index("run01") + 2  # run01, x = 9: run00's scans at x = 8 lie 1 m away
+    pos = np.array([s.position for s in scans])
+    d = np.linalg.norm(pos - pos[q], axis=1)
+    near = int(np.flatnonzero((np.array(runs) == "run00") & (d < 2))[0])
+    far = [int(i) for i in np.argsort(-d)[:3]]
+    found = [np.zeros(0, np.int64)] * len(scans)
+    found[q] = np.array([far[0], far[1], near, far[2]])
+    setting = RotationSetting.parse("yaw:180")
+    out, top1 = rerank_by_registration(scans, setting, found, k=3)
+    assert out[q][0] == near and set(out[q][1:3].tolist()) == {far[0], far[1]} and out[q][3] == far[2]
+    assert top1[q] < -10 and np.isnan(top1[0])
+    with pytest.raises(ValueError, match="at least 1"):
+        rerank_by_registration(scans, setting, found, k=0)
+
+
+def test_cli_rerank_adds_registration_rows(toy, tmp_path):
+    from training.evaluate_cli import main
+
+    out = tmp_path / "out"
+    assert main(["--protocol", "revisit", "--data", str(toy), "--model", "scancontext", "--rotation", "none",
+                 "--gap", "5", "--rerank", "3", "--rerank-baselines", "--out", str(out)]) == 0
+    rows = json.loads((out / "revisit.json").read_text())["datasets"][toy.name]["rows"]
+    plain, reg = ({r["model"]: r for r in rows}[m]["radii"]["5"] for m in ("scancontext", "scancontext+reg"))
+    assert reg["n_queries"] == plain["n_queries"] and reg["recall_at_1"] >= plain["recall_at_1"]
+    # the top 3 only change order, so the top 5 and 25 hold the same scans
+    assert reg["recall_at_5"] == plain["recall_at_5"] and reg["recall_at_25"] == plain["recall_at_25"]
+    assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "-1", "--out", str(out)]) == 8
