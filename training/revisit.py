@@ -32,7 +32,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -241,11 +241,20 @@ def rotated_scan(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return np.asarray(points, np.float64)[:, :3] @ rotation.T
 
 
-def prepare_config_for(setting: RotationSetting):
-    """``gravity="unknown"`` under SO(3) (no axis can be trusted as up), the default otherwise."""
-    from model.preprocess import PrepareConfig
+def prepare_config_for(setting: RotationSetting, profile: str | None = None):
+    """The preprocessing of a scan of sensor ``profile`` under ``setting``.
 
-    return PrepareConfig(gravity="unknown") if setting.kind == "so3" else PrepareConfig()
+    A profile :mod:`model.sensors` knows (``livox``, ``vlp16:handheld``, ...) gets that sensor's
+    preprocessing, as ``rpr-index build --sensor`` and the service give it (a Livox's wider crop,
+    a VLP-16's nearest returns dropped); any other profile (``kitti``, a label of one's own) the
+    default. Under SO(3) gravity is unknown whatever the mount: no axis can be trusted as up.
+    """
+    from model.preprocess import PrepareConfig
+    from model.sensors import SENSORS, prepare_config
+
+    known = profile is not None and profile.partition(":")[0].lower() in SENSORS
+    config = prepare_config(profile) if known else PrepareConfig()
+    return replace(config, gravity="unknown") if setting.kind == "so3" else config
 
 
 def prepare_all(scans: Sequence[Scan], setting: RotationSetting, seed: int = 0,
@@ -254,13 +263,15 @@ def prepare_all(scans: Sequence[Scan], setting: RotationSetting, seed: int = 0,
     from model.errors import RprError
     from model.preprocess import prepare
 
-    config = prepare_config_for(setting)
+    configs: dict[str, object] = {}
     out: list[np.ndarray | None] = []
     failures: list[str] = []
     bar = _bar(len(scans), f"preparing ({setting.label})", progress)
     for s in scans:
+        if s.profile not in configs:
+            configs[s.profile] = prepare_config_for(setting, s.profile)
         try:
-            out.append(prepare(rotated_scan(s.read(), rotation_of(setting, s.key, seed)), config))
+            out.append(prepare(rotated_scan(s.read(), rotation_of(setting, s.key, seed)), configs[s.profile]))
         except RprError as e:  # a scan the encoder cannot take is a miss, not a crash
             out.append(None)
             failures.append(f"{s.key}: {e}")

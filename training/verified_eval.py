@@ -241,6 +241,9 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
     if len({s.frame for s in scans}) > 1:
         raise DatasetError(f"the verified evaluation takes one frame at a time, found {len({s.frame for s in scans})} "
                            "(evaluate each sequence of its own frame separately)")
+    profiles = sorted({s.profile for s in scans})
+    # one sensor's preprocessing for the map and its queries; mixed sensors take the default
+    profile = profiles[0] if len(profiles) == 1 else None
     map_idx, query_idx = split_map(scans, regions, map_runs, map_fraction)
     if balanced_queries:
         query_idx = balanced(scans, map_idx, query_idx, balanced_queries, radius, unmapped_radius)
@@ -257,7 +260,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                 build = {"count": mi.manifest.get("count"), "kind": mi.manifest.get("kind")}
         else:
             build = build_index(write_map_folder(map_scans, where.parent / f"{where.name}.map"), where, encoder,
-                                progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none")))
+                                progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none"), profile))
         build_s = time.perf_counter() - t0
         calibration: dict = {"calibrated": False}
         fitted: dict[str, dict] = {}
@@ -289,7 +292,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
             out_settings, out_queries = {}, {}
             for text in settings:
                 setting = RotationSetting.parse(text)
-                config = prepare_config_for(setting)
+                config = prepare_config_for(setting, profile)
                 if config.gravity not in descriptors:  # the map's descriptors under this preprocessing
                     order = [scans[scan_of_id[int(i)]] for i in ids]
                     descriptors[config.gravity] = _encode(encoder, [_prepared(s.read(), config) for s in order])

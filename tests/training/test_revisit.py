@@ -266,3 +266,17 @@ def test_cli_rerank_adds_registration_rows(toy, tmp_path):
     # the top 3 only change order, so the top 5 and 25 hold the same scans
     assert reg["recall_at_5"] == plain["recall_at_5"] and reg["recall_at_25"] == plain["recall_at_25"]
     assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "-1", "--out", str(out)]) == 8
+
+
+def test_each_sensor_profile_is_prepared_as_the_service_prepares_it():
+    from model.preprocess import PrepareConfig
+    from model.sensors import prepare_config
+    from training.revisit import prepare_config_for
+
+    none, so3 = RotationSetting.parse("none"), RotationSetting.parse("so3")
+    assert prepare_config_for(none, "livox") == prepare_config("livox") != PrepareConfig()
+    assert prepare_config_for(none, "livox").crop_radius == 60.0
+    assert prepare_config_for(so3, "vlp16").gravity == "unknown"
+    assert prepare_config_for(none, "vlp16:handheld").gravity == "unknown"  # the mount's own
+    assert prepare_config_for(none, "kitti") == prepare_config_for(none) == PrepareConfig()
+    assert prepare_config_for(so3, "toy64") == PrepareConfig(gravity="unknown")
