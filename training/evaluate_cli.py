@@ -163,11 +163,6 @@ def run_revisit(args: argparse.Namespace) -> dict:
         raise ConfigError(f"expected positive --radius and --gap >= 0, found {radii} and {args.gap}")
     if args.rerank < 0:
         raise ConfigError(f"--rerank takes the number of candidates to re-order (0: off), found {args.rerank}")
-    from training.revisit_rerank import ORDERS
-
-    rerank_orders = _split(args.rerank_order or ["inliers"])
-    if not rerank_orders or any(o not in ORDERS for o in rerank_orders):
-        raise ConfigError(f"--rerank-order takes {', '.join(ORDERS)}, comma-separated; found {args.rerank_order}")
     if any(m not in revisit.MODES for m in modes) or not modes:
         raise ConfigError(f"--revisit-modes takes {', '.join(revisit.MODES)}, found {args.revisit_modes}")
     sources = [p for p in (args.data, args.kitti) if p is not None]
@@ -195,7 +190,6 @@ def run_revisit(args: argparse.Namespace) -> dict:
 
         result = revisit.evaluate_revisits(methods, data, rotations, seed=args.seed, progress=progress,
                                            on_setting=keep, rerank=args.rerank,
-                                           rerank_orders=rerank_orders,
                                            rerank_methods=[m.name for m, family in zip(methods, families, strict=True)
                                                            if args.rerank_baselines or family == "rprnet"])
         keep(result)
@@ -312,10 +306,6 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--rerank", type=int, default=0, metavar="K",
                    help="also rows '<model>+reg': each query's top K re-ordered by registration onto the "
                         "query, as the service's verify=true does (default 0: off; 10 is the service's k)")
-    r.add_argument("--rerank-order", action="append", default=None,
-                   help="how --rerank orders the top K: inliers (the service's default calibration; row "
-                        "'+reg'), nearest (the credible candidate the registration places nearest; row "
-                        "'+reg-nearest'), or both comma-separated, from the same registrations (default inliers)")
     r.add_argument("--rerank-baselines", action="store_true",
                    help="with --rerank, re-rank Scan Context's and PointNetVLAD's answers too (default RPR-Net only)")
     r.add_argument("--verify", action="store_true",

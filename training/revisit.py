@@ -492,8 +492,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                       progress: bool = False,
                       on_prepared: Callable[[RotationSetting, list[np.ndarray | None]], None] | None = None,
                       on_setting: Callable[[dict], None] | None = None,
-                      rerank: int = 0, rerank_methods: Sequence[str] | None = None,
-                      rerank_orders: Sequence[str] = ("inliers",)) -> dict:
+                      rerank: int = 0, rerank_methods: Sequence[str] | None = None) -> dict:
     """Every method under every rotation on one source: ``{"rows": [...], "failures": {...}}``.
 
     Each row: dataset, profile (``all`` and each profile), model, rotation, and the figures of
@@ -501,8 +500,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
     ``on_setting`` the results so far after each setting (to write a report a long run keeps).
     ``rerank`` > 0 adds, for each method named in ``rerank_methods`` (default: all), a row
     ``<name>+reg`` whose top ``rerank`` are re-ordered by registration
-    (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``),
-    one per ``rerank_orders`` (``nearest``: ``<name>+reg-nearest``).
+    (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``).
     """
     rows, failures, timings = [], {}, {}
     for text in settings:
@@ -526,11 +524,9 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                 from training.revisit_rerank import rerank_by_registration
 
                 t0 = time.perf_counter()
-                by_order = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress,
-                                                  orders=rerank_orders)
+                reordered, score = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress)
                 timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
-                answers += [(f"{method.name}+reg" + ("" if o == "inliers" else f"-{o}"), *by_order[o])
-                            for o in rerank_orders]
+                answers.append((f"{method.name}+reg", reordered, score))
             for name, found, top1 in answers:
                 rows += _score_rows(data, name, setting, found, top1)
         if on_setting is not None:

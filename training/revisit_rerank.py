@@ -9,14 +9,6 @@ recall@k and beyond are unchanged and recall@1 after re-ranking is bounded by re
 
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
 minus its inlier count: more inliers, a more confident answer.
-
-``order="nearest"`` puts first, among the candidates whose registration is credible (at least
-:data:`NEAREST_MIN_INLIERS` inliers and :data:`NEAREST_SHARE` of the most any candidate got),
-the one the registration places nearest the query (the smallest translation). Why: scans a few
-metres apart overlap almost as much, so their inlier counts are close and the most inliers
-often goes to a scan 5-10 m away whose registration is right (its offset is its true distance),
-which the protocol's 5 m radius counts as a miss; the registration measures that distance, so
-the nearest credible candidate is the better answer to "where am I".
 """
 
 from __future__ import annotations
@@ -29,14 +21,11 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 DEFAULT_RERANK_K = 10
-ORDERS = ("inliers", "nearest")
-NEAREST_MIN_INLIERS = 10  # below this a registration is no evidence (unrelated scans reach ~5-8)
-NEAREST_SHARE = 0.5  # ... nor one with under half the best candidate's inliers
 
 
 def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray], k: int = DEFAULT_RERANK_K,
-                           seed: int = 0, config=None, progress: bool = False,
-                           orders: Sequence[str] = ("inliers",)) -> dict[str, tuple[list[np.ndarray], np.ndarray]]:
+                           seed: int = 0, config=None, progress: bool = False
+                           ) -> tuple[list[np.ndarray], np.ndarray]:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -46,12 +35,9 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         found: per query, candidate indices best first (:func:`training.revisit.search_candidates`).
         k: how many of each list are registered and re-ordered.
         config: :class:`registration.RegistrationConfig` (default: the service's).
-        orders: each of ``"inliers"`` (the service's default calibration) and ``"nearest"``
-            (module doc) wanted; the registrations are made once for all.
 
     Returns:
-        ``{order: (found re-ordered, top-1 score as a distance: minus its inliers; NaN without
-        an answer)}``.
+        (found re-ordered, top-1 score as a distance: minus its inliers; NaN without an answer).
         A scan registration cannot take (too few points after cropping) is a candidate with 0
         inliers, or a query whose list keeps the descriptor's order.
     """
@@ -66,9 +52,6 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
 
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
-    bad = [o for o in orders if o not in ORDERS]
-    if bad or not orders:
-        raise ValueError(f"orders must be among {', '.join(ORDERS)}, got {list(orders)!r}")
     cfg = config or RegistrationConfig()
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
     clouds: dict[int, object] = {}
@@ -83,13 +66,13 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
                 clouds[i] = None
         return clouds[i]
 
-    out: dict[str, tuple[list[np.ndarray], np.ndarray]] = {o: ([], np.full(len(found), np.nan)) for o in orders}
+    out: list[np.ndarray] = []
+    top1 = np.full(len(found), np.nan)
     bar = _bar(sum(1 for f in found if len(f)), f"re-ranking ({setting.label})", progress)
     for i, cand in enumerate(found):
         cand = np.asarray(cand)
         if not len(cand):
-            for lists, _ in out.values():
-                lists.append(cand)
+            out.append(cand)
             continue
         head, tail = cand[:k], cand[k:]
         query = cloud(i)
@@ -97,28 +80,13 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         usable = [(j, c) for j, c in stored if c is not None]
         inliers = np.zeros(len(head), np.int64)
         fitness = np.zeros(len(head))
-        offset = np.full(len(head), np.inf)
         if query is not None and usable:
             results = verify_candidates(query, [c for _, c in usable], cfg)
             for (j, _), r in zip(usable, results, strict=True):
                 inliers[j], fitness[j] = r.inliers, r.fitness
-                offset[j] = float(np.linalg.norm(r.transform[:3, 3]))
-        for o, (lists, top1) in out.items():
-            ranked = _ranked(o, inliers, fitness, offset)
-            lists.append(np.concatenate([head[ranked], tail]))
-            top1[i] = -float(inliers[ranked[0]])
+        order = sorted(range(len(head)), key=lambda j: (-inliers[j], -fitness[j], j))
+        out.append(np.concatenate([head[order], tail]))
+        top1[i] = -float(inliers[order[0]])
         bar.update(1)
     bar.close()
-    return out
-
-
-def _ranked(order: str, inliers: np.ndarray, fitness: np.ndarray, offset: np.ndarray) -> list[int]:
-    """Positions in the top-k, best first, under ``order`` (module doc)."""
-    ranked = sorted(range(len(inliers)), key=lambda j: (-inliers[j], -fitness[j], j))
-    if order == "nearest":
-        floor = max(NEAREST_MIN_INLIERS, NEAREST_SHARE * inliers.max(initial=0))
-        credible = [j for j in ranked if inliers[j] >= floor]
-        if credible:
-            first = min(credible, key=lambda j: (offset[j], ranked.index(j)))
-            ranked = [first] + [j for j in ranked if j != first]
-    return ranked
+    return out, top1

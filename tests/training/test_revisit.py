@@ -247,25 +247,11 @@ def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_fi
     found = [np.zeros(0, np.int64)] * len(scans)
     found[q] = np.array([far[0], far[1], near, far[2]])
     setting = RotationSetting.parse("yaw:180")
-    by_order = rerank_by_registration(scans, setting, found, k=3, orders=("inliers", "nearest"))
-    for out, top1 in by_order.values():
-        assert out[q][0] == near and set(out[q][1:3].tolist()) == {far[0], far[1]} and out[q][3] == far[2]
-        assert top1[q] < -10 and np.isnan(top1[0])
+    out, top1 = rerank_by_registration(scans, setting, found, k=3)
+    assert out[q][0] == near and set(out[q][1:3].tolist()) == {far[0], far[1]} and out[q][3] == far[2]
+    assert top1[q] < -10 and np.isnan(top1[0])
     with pytest.raises(ValueError, match="at least 1"):
         rerank_by_registration(scans, setting, found, k=0)
-    with pytest.raises(ValueError, match="among inliers, nearest"):
-        rerank_by_registration(scans, setting, found, orders=("closest",))
-
-
-def test_nearest_order_prefers_the_nearest_credible_registration():
-    from training.revisit_rerank import _ranked
-
-    inliers, fitness = np.array([40, 30, 12, 9]), np.array([0.5, 0.4, 0.3, 0.2])
-    offset = np.array([8.0, 3.0, 0.5, 0.1])
-    assert _ranked("inliers", inliers, fitness, offset) == [0, 1, 2, 3]
-    # 12 < half of 40 and 9 < 10: not credible, however near; 30 at 3 m is
-    assert _ranked("nearest", inliers, fitness, offset) == [1, 0, 2, 3]
-    assert _ranked("nearest", np.array([8, 5]), fitness[:2], offset[:2]) == [0, 1]  # none credible
 
 
 def test_cli_rerank_adds_registration_rows(toy, tmp_path):
@@ -273,17 +259,13 @@ def test_cli_rerank_adds_registration_rows(toy, tmp_path):
 
     out = tmp_path / "out"
     assert main(["--protocol", "revisit", "--data", str(toy), "--model", "scancontext", "--rotation", "none",
-                 "--gap", "5", "--rerank", "3", "--rerank-baselines", "--rerank-order", "inliers,nearest",
-                 "--out", str(out)]) == 0
+                 "--gap", "5", "--rerank", "3", "--rerank-baselines", "--out", str(out)]) == 0
     rows = json.loads((out / "revisit.json").read_text())["datasets"][toy.name]["rows"]
     plain, reg = ({r["model"]: r for r in rows}[m]["radii"]["5"] for m in ("scancontext", "scancontext+reg"))
     assert reg["n_queries"] == plain["n_queries"] and reg["recall_at_1"] >= plain["recall_at_1"]
     # the top 3 only change order, so the top 5 and 25 hold the same scans
     assert reg["recall_at_5"] == plain["recall_at_5"] and reg["recall_at_25"] == plain["recall_at_25"]
-    assert {r["model"] for r in rows} == {"scancontext", "scancontext+reg", "scancontext+reg-nearest"}
     assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "-1", "--out", str(out)]) == 8
-    assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "3", "--rerank-order", "near",
-                 "--out", str(out)]) == 8
 
 
 def test_each_sensor_profile_is_prepared_as_the_service_prepares_it():
