@@ -173,7 +173,8 @@ def run_revisit(args: argparse.Namespace) -> dict:
     methods += [build_method("rprnet", w, Path(w).stem) for w in args.extra_weights]
     families = models + ["rprnet"] * len(args.extra_weights)
     out: dict = {"protocol": {"name": "revisit", "gap_s": args.gap, "radii_m": radii, "modes": modes,
-                              "rotations": rotations, "seed": args.seed, "max_scans_per_run": args.max_scans},
+                              "rotations": rotations, "seed": args.seed, "max_scans_per_run": args.max_scans,
+                              "rerank_k": args.rerank},
                  "models": {m.name: m.info for m in methods}, "datasets": {}}
     verified: dict = {"datasets": {}}
     args.out.mkdir(parents=True, exist_ok=True)
