@@ -384,7 +384,8 @@ def precision_recall(distance: np.ndarray, correct: np.ndarray, n_positive: int)
 
 
 def score_revisits(found: Sequence[np.ndarray], distance: np.ndarray, truth: RevisitTruth,
-                   subset: np.ndarray | None = None, ks: Sequence[int] = RECALL_AT) -> dict:
+                   subset: np.ndarray | None = None, ks: Sequence[int] = RECALL_AT,
+                   localised: np.ndarray | None = None) -> dict:
     """Recall@k, F1max and the precision-recall curve of one method, rotation and radius.
 
     Args:
@@ -392,6 +393,9 @@ def score_revisits(found: Sequence[np.ndarray], distance: np.ndarray, truth: Rev
         distance: (n,) the top-1 descriptor distance (NaN where no answer).
         truth: :func:`revisit_truth` of the same queries.
         subset: (n,) bool, the queries to score (a sensor profile); all by default.
+        localised: (n,) bool, where the answer carries a pose: the top-1's pose is right
+            (:mod:`training.revisit_rerank`); adds ``localised_at_1``, the share of queries
+            with a revisit that it localises.
     """
     n = len(found)
     sel = np.ones(n, bool) if subset is None else np.asarray(subset, bool)
@@ -404,8 +408,11 @@ def score_revisits(found: Sequence[np.ndarray], distance: np.ndarray, truth: Rev
 
     def recalls(mask: np.ndarray) -> dict:
         m = int(mask.sum())
-        return {"n_queries": m, **{f"recall_at_{k}": round(float((hit_rank[mask] <= k).mean() * 100), 2) if m else None
-                                   for k in ks}}
+        out = {"n_queries": m, **{f"recall_at_{k}": round(float((hit_rank[mask] <= k).mean() * 100), 2) if m else None
+                                  for k in ks}}
+        if localised is not None:
+            out["localised_at_1"] = round(float(np.asarray(localised)[mask].mean() * 100), 2) if m else None
+        return out
 
     top1_correct = np.array([len(found[i]) > 0 and bool(np.isin(found[i][0], truth.true[i]).any())
                              for i in range(n)], bool)
@@ -519,30 +526,31 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
             found, top1 = search_candidates(method, desc, valid, data.candidates)
             seconds = time.perf_counter() - t0
             timings[f"{method.name}/{setting.label}"] = round(seconds, 2)
-            answers = [(method.name, found, top1)]
+            answers: list[tuple] = [(method.name, found, top1)]
             if rerank > 0 and (rerank_methods is None or method.name in rerank_methods):
                 from training.revisit_rerank import rerank_by_registration
 
                 t0 = time.perf_counter()
-                reordered, score = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress)
+                rr = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress)
                 timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
-                answers.append((f"{method.name}+reg", reordered, score))
-            for name, found, top1 in answers:
-                rows += _score_rows(data, name, setting, found, top1)
+                answers.append((f"{method.name}+reg", rr.found, rr.top1_distance, rr.localised()))
+            for name, found, top1, *localised in answers:
+                rows += _score_rows(data, name, setting, found, top1, *localised)
         if on_setting is not None:
             on_setting({"rows": rows, "prepare_failures": failures, "seconds": timings})
     return {"rows": rows, "prepare_failures": failures, "seconds": timings}
 
 
 def _score_rows(data: RevisitData, name: str, setting: RotationSetting, found: list[np.ndarray],
-                top1: np.ndarray) -> list[dict]:
+                top1: np.ndarray, localised: np.ndarray | None = None) -> list[dict]:
     """One row per profile (``all`` first where there are several) of one answer list."""
     rows = []
     for profile in ["all", *data.profiles] if len(data.profiles) > 1 else ["all"]:
         subset = None if profile == "all" else np.array([s.profile == profile for s in data.scans])
         row = {"dataset": data.name, "profile": profile if len(data.profiles) > 1 else data.profiles[0],
                "model": name, "rotation": setting.label,
-               "radii": {f"{r:g}": score_revisits(found, top1, t, subset) for r, t in data.truths.items()}}
+               "radii": {f"{r:g}": score_revisits(found, top1, t, subset, localised=localised)
+                         for r, t in data.truths.items()}}
         rows.append(row)
         r5 = next(iter(row["radii"].values()))
         log.info("%s %s %s %s: R@1 %s (%d queries), F1max %.3f", data.name, row["profile"], name,
@@ -576,14 +584,22 @@ def markdown(results: dict) -> str:
         lines.append(f"`{ds['source']}`: {ds['summary']['scans']} scans, runs {', '.join(ds['summary']['runs'])}; "
                      + ", ".join(f"{k} {v}" for k, v in ds["summary"].items() if k.startswith(("revisits", "opposite"))))
         lines.append("")
-        lines.append("| profile | model | rotation | R m | queries | R@1 | R@5 | R@25 | F1max | opposite n | opp. R@1 | opp. R@25 |")
-        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        lines.append("| profile | model | rotation | R m | queries | R@1 | R@5 | R@25 | F1max | localised | opposite n "
+                     "| opp. R@1 | opp. R@25 | opp. localised |")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for row in ds["rows"]:
             for r, f in row["radii"].items():
                 o = f["opposite"]
                 lines.append(f"| {row['profile']} | {row['model']} | {row['rotation']} | {r} | {f['n_queries']} | "
                              f"{_cell(f['recall_at_1'])} | {_cell(f['recall_at_5'])} | {_cell(f['recall_at_25'])} | "
-                             f"{f['f1max']:.3f} | {o['n_queries']} | {_cell(o['recall_at_1'])} | {_cell(o['recall_at_25'])} |")
+                             f"{f['f1max']:.3f} | {_cell(f.get('localised_at_1'))} | {o['n_queries']} | "
+                             f"{_cell(o['recall_at_1'])} | {_cell(o['recall_at_25'])} | {_cell(o.get('localised_at_1'))} |")
+        if any("localised_at_1" in f for row in ds["rows"] for f in row["radii"].values()):
+            from training.revisit_rerank import LOCALISED_DEG, LOCALISED_M
+
+            lines.append("")
+            lines.append(f"localised: the top-1's verified pose within {LOCALISED_M:g} m and {LOCALISED_DEG:g} deg of "
+                         "the query's true pose (rows with registration), over the queries with a revisit.")
         fails = {k: v["count"] for k, v in ds.get("prepare_failures", {}).items() if v["count"]}
         if fails:
             lines.append("")

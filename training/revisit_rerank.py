@@ -9,23 +9,44 @@ recall@k and beyond are unchanged and recall@1 after re-ranking is bounded by re
 
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
 minus its inlier count: more inliers, a more confident answer.
+
+The answer also carries a pose: the candidate's pose composed with the registration. Its error
+against the query's true pose is what a robot acts on, whichever scan was answered: a query is
+*localised* when its top-1's pose lies within :data:`LOCALISED_M` metres and
+:data:`LOCALISED_DEG` degrees of the truth (a scan 7 m away, registered right, localises the
+query although recall at 5 m counts it a miss; a wrong registration of a near scan does not).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
 log = logging.getLogger(__name__)
 
 DEFAULT_RERANK_K = 10
+LOCALISED_M = 1.0
+LOCALISED_DEG = 5.0
+
+
+class Reranked(NamedTuple):
+    """What :func:`rerank_by_registration` gives back, indexed like its ``found``."""
+
+    found: list[np.ndarray]  # candidate indices, the top k re-ordered
+    top1_distance: np.ndarray  # (n,) minus the top-1's inliers; NaN without an answer
+    pose_error: np.ndarray  # (n, 2) metres and degrees of the top-1's pose; NaN without one
+
+    def localised(self) -> np.ndarray:
+        """(n,) bool: the top-1's pose within LOCALISED_M and LOCALISED_DEG of the truth."""
+        err = np.nan_to_num(self.pose_error, nan=np.inf)
+        return (err[:, 0] <= LOCALISED_M) & (err[:, 1] <= LOCALISED_DEG)
 
 
 def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray], k: int = DEFAULT_RERANK_K,
-                           seed: int = 0, config=None, progress: bool = False
-                           ) -> tuple[list[np.ndarray], np.ndarray]:
+                           seed: int = 0, config=None, progress: bool = False) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -37,7 +58,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         config: :class:`registration.RegistrationConfig` (default: the service's).
 
     Returns:
-        (found re-ordered, top-1 score as a distance: minus its inliers; NaN without an answer).
+        A :class:`Reranked`.
         A scan registration cannot take (too few points after cropping) is a candidate with 0
         inliers, or a query whose list keeps the descriptor's order.
     """
@@ -68,6 +89,14 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
 
     out: list[np.ndarray] = []
     top1 = np.full(len(found), np.nan)
+    pose_error = np.full((len(found), 2), np.nan)
+    turn: dict[int, np.ndarray] = {}
+
+    def rotation(i: int) -> np.ndarray:  # 4x4: the turn applied to scan i's points
+        if i not in turn:
+            turn[i] = np.eye(4)
+            turn[i][:3, :3] = rotation_of(setting, scans[i].key, seed)
+        return turn[i]
     bar = _bar(sum(1 for f in found if len(f)), f"re-ranking ({setting.label})", progress)
     for i, cand in enumerate(found):
         cand = np.asarray(cand)
@@ -80,13 +109,26 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         usable = [(j, c) for j, c in stored if c is not None]
         inliers = np.zeros(len(head), np.int64)
         fitness = np.zeros(len(head))
+        transforms: dict[int, np.ndarray] = {}
         if query is not None and usable:
             results = verify_candidates(query, [c for _, c in usable], cfg)
             for (j, _), r in zip(usable, results, strict=True):
-                inliers[j], fitness[j] = r.inliers, r.fitness
+                inliers[j], fitness[j], transforms[j] = r.inliers, r.fitness, r.transform
         order = sorted(range(len(head)), key=lambda j: (-inliers[j], -fitness[j], j))
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -float(inliers[order[0]])
+        if order[0] in transforms:
+            c = int(head[order[0]])
+            # the transform takes the turned query into the turned candidate's frame
+            est = scans[c].pose @ np.linalg.inv(rotation(c)) @ transforms[order[0]] @ rotation(i)
+            pose_error[i] = _pose_error(est, scans[i].pose)
         bar.update(1)
     bar.close()
-    return out, top1
+    return Reranked(out, top1, pose_error)
+
+
+def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two 4x4 poses."""
+    delta = np.linalg.inv(truth) @ estimate
+    cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.arccos(cos)))

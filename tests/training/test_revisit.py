@@ -247,9 +247,13 @@ def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_fi
     found = [np.zeros(0, np.int64)] * len(scans)
     found[q] = np.array([far[0], far[1], near, far[2]])
     setting = RotationSetting.parse("yaw:180")
-    out, top1 = rerank_by_registration(scans, setting, found, k=3)
+    rr = rerank_by_registration(scans, setting, found, k=3)
+    out, top1 = rr.found, rr.top1_distance
     assert out[q][0] == near and set(out[q][1:3].tolist()) == {far[0], far[1]} and out[q][3] == far[2]
     assert top1[q] < -10 and np.isnan(top1[0])
+    # the answer's pose: the candidate's pose and the registration, both scans turned 180 deg
+    assert rr.pose_error[q, 0] < 0.3 and rr.pose_error[q, 1] < 2 and rr.localised()[q]
+    assert np.isnan(rr.pose_error[0]).all() and not rr.localised()[0]
     with pytest.raises(ValueError, match="at least 1"):
         rerank_by_registration(scans, setting, found, k=0)
 
@@ -265,6 +269,8 @@ def test_cli_rerank_adds_registration_rows(toy, tmp_path):
     assert reg["n_queries"] == plain["n_queries"] and reg["recall_at_1"] >= plain["recall_at_1"]
     # the top 3 only change order, so the top 5 and 25 hold the same scans
     assert reg["recall_at_5"] == plain["recall_at_5"] and reg["recall_at_25"] == plain["recall_at_25"]
+    assert "localised_at_1" not in plain and reg["localised_at_1"] >= 50
+    assert "| localised |" in (out / "revisit.md").read_text()
     assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "-1", "--out", str(out)]) == 8
 
 
