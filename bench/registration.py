@@ -7,10 +7,14 @@ Prints, for the default configuration (and the fine-alignment variants):
 - success rate (rotation < 2 deg and translation < 0.5 m) and median rotation / translation
   error over KITTI pairs (frames a few metres apart in each of sequences 00-05) with the
   source unrotated, turned 180 degrees in yaw, and under a random SO(3) rotation;
+- inliers and fitness of the answers: a tilted scan is voxelised on a grid levelled to its
+  ground (``RegistrationConfig.level_min_tilt``); "axis-aligned grid" is the behaviour before;
 - the verification scenario of issue 12: one query's features computed once, then 10 stored
-  candidates (read back from their compact arrays) registered onto it, ms per query.
+  candidates (read back from their compact arrays) registered onto it, ms per query, with the
+  query turned 180 degrees in yaw or by a random SO(3) rotation.
 
-Run: ``.venv/bin/python bench/registration.py [--repeats 3] [--json out.json]``. On a shared
+Run: ``.venv/bin/python bench/registration.py [--repeats 3] [--json out.json] [--wide]``
+(``--wide``: the levelled against the axis-aligned voxel grid on 60 pairs as well). On a shared
 machine compare within one run; the load average at the start is printed.
 """
 
@@ -87,6 +91,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3, help="timing repeats per pair (median kept)")
     ap.add_argument("--json", type=Path, help="write the figures here too")
+    ap.add_argument("--wide", action="store_true",
+                    help="also the levelled vs axis-aligned grid on 60 pairs (3-9 frames apart)")
     args = ap.parse_args()
     if not KITTI.is_dir():
         raise SystemExit(f"KITTI scans not found at {KITTI}")
@@ -96,6 +102,8 @@ def main() -> None:
 
     variants = {
         "GICP (default)": RegistrationConfig(),
+        # the grid before issue 12's levelling, on both sides (RegistrationConfig.level_min_tilt)
+        "GICP, axis-aligned grid": RegistrationConfig(level_min_tilt=None),
         "PLANE_ICP": RegistrationConfig(fine_method="PLANE_ICP"),
         "global only": RegistrationConfig(fine_method="none"),
         "fast: 40 m, 500 kp, PLANE_ICP": RegistrationConfig(
@@ -132,8 +140,10 @@ def main() -> None:
         "p90": float(np.percentile(feat_ms, 90)),
     }
 
-    header = "| variant | rotation | pairs | success | rot err deg (p50) | trans err m (p50) | global ms p50/p90 | fine ms p50/p90 | score ms p50/p90 | pair total ms p50/p90 |"
-    print("\n" + header + "\n" + "|---" * 10 + "|")
+    header = ("| variant | rotation | pairs | success | rot err deg (p50) | trans err m (p50) | "
+              "inliers p50 / mean | fitness p50 | global ms p50/p90 | fine ms p50/p90 | "
+              "score ms p50/p90 | pair total ms p50/p90 |")
+    print("\n" + header + "\n" + "|---" * 12 + "|")
     for name, vcfg in variants.items():
         for mode in ("none", "yaw180", "so3"):
             rec = {
@@ -144,16 +154,16 @@ def main() -> None:
                 "fine": [],
                 "score": [],
                 "total": [],
+                "inliers": [],
+                "fitness": [],
             }
             for i, (s, (a, b)) in enumerate((s, p) for s in SEQS for p in PAIRS):
                 m = turn(mode, i)
                 truth = np.linalg.inv(poses[s][b]) @ poses[s][a] @ np.linalg.inv(m)
                 src = prepare(raw[(s, a)] @ m[:3, :3].T, vcfg)
-                tgt = (
-                    prepared[(s, b)]
-                    if vcfg.max_range == cfg.max_range
-                    else prepare(raw[(s, b)], vcfg)
-                )
+                same_prep = (vcfg.max_range, vcfg.max_keypoints, vcfg.level_min_tilt) == (
+                    cfg.max_range, cfg.max_keypoints, cfg.level_min_tilt)
+                tgt = prepared[(s, b)] if same_prep else prepare(raw[(s, b)], vcfg)
                 runs = []
                 for _ in range(args.repeats):
                     tgt = RegCloud(tgt.points, tgt.normals, tgt.keypoints, tgt.features, tgt.voxel)
@@ -163,42 +173,55 @@ def main() -> None:
                 rec["ok"].append(rot < 2.0 and trans < 0.5)
                 rec["rot"].append(rot)
                 rec["trans"].append(trans)
+                rec["inliers"].append(res.inliers)
+                rec["fitness"].append(res.fitness)
                 for k in ("global", "fine", "score"):
                     rec[k].append(float(np.median([r.stages_ms[k] for r in runs])))
                 rec["total"].append(float(np.median([r.time_ms for r in runs])))
             n = len(rec["ok"])
             print(
                 f"| {name} | {mode} | {n} | {sum(rec['ok'])}/{n} | {np.median(rec['rot']):.2f} | "
-                f"{np.median(rec['trans']):.3f} | {stats(rec['global'])} | {stats(rec['fine'])} | "
+                f"{np.median(rec['trans']):.3f} | {np.median(rec['inliers']):.0f} / "
+                f"{np.mean(rec['inliers']):.1f} | {np.median(rec['fitness']):.3f} | "
+                f"{stats(rec['global'])} | {stats(rec['fine'])} | "
                 f"{stats(rec['score'])} | {stats(rec['total'])} |"
             )
             results[f"{name}/{mode}"] = {
                 k: (float(np.mean(v)) if k == "ok" else float(np.median(v))) for k, v in rec.items()
             }
+            results[f"{name}/{mode}"]["inliers_mean"] = float(np.mean(rec["inliers"]))
 
     # Issue 12's scenario: query features once + 10 stored candidates (9 from the query's own
     # sequence, one from another), the query turned 180 degrees. Wall time and process CPU time
     # (all threads) side by side: on a shared machine the CPU time is the steadier figure.
     # The early exit is opt-in (it gives up re-ranking the rest of the list): shown for its time.
     scenarios = {
-        "all refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=None), 1),
-        "top 3 refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=3), 1),
-        "default (top 1 refined), 1 thread": (cfg, 1),
-        "default (top 1 refined), 2 threads": (cfg, 2),
-        "early exit at 40 inliers, 1 thread": (dataclasses.replace(cfg, early_exit_inliers=40), 1),
-        "fast variant, 2 threads": (variants["fast: 40 m, 500 kp, PLANE_ICP"], 2),
+        "all refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=None), 1, "yaw180"),
+        "top 3 refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=3), 1, "yaw180"),
+        "default (top 1 refined), 1 thread": (cfg, 1, "yaw180"),
+        "default (top 1 refined), 2 threads": (cfg, 2, "yaw180"),
+        "default, 2 threads, SO(3) query": (cfg, 2, "so3"),
+        "axis-aligned grid, 2 threads, SO(3) query": (variants["GICP, axis-aligned grid"], 2, "so3"),
+        "early exit at 40 inliers, 1 thread": (
+            dataclasses.replace(cfg, early_exit_inliers=40), 1, "yaw180"),
+        "fast variant, 2 threads": (variants["fast: 40 m, 500 kp, PLANE_ICP"], 2, "yaw180"),
     }
-    print("\n| verify 10 candidates | wall ms p50 / p90 | CPU ms p50 | query features ms | "
-          "global / fine / score ms (per-candidate sums; threads overlap them) | best candidate's pose ok | target 40 ms p50 |"
-          "\n|---|---|---|---|---|---|---|")
-    for name, (vcfg, workers) in scenarios.items():
-        compact = {k: prepare(v, vcfg).to_compact() for k, v in raw.items()}
-        per_query, cpu, feat_q, ok = [], [], [], 0
+    print("\n| verify 10 candidates | query | wall ms p50 / p90 | CPU ms p50 | query features ms | "
+          "global / fine / score ms (per-candidate sums; threads overlap them) | "
+          "best candidate's pose ok | its inliers p50 | target 40 ms p50 |"
+          "\n|---|---|---|---|---|---|---|---|---|")
+    compacts: dict = {}
+    for name, (vcfg, workers, qmode) in scenarios.items():
+        ckey = (vcfg.max_range, vcfg.max_keypoints, vcfg.level_min_tilt)
+        if ckey not in compacts:
+            compacts[ckey] = {k: prepare(v, vcfg).to_compact() for k, v in raw.items()}
+        compact = compacts[ckey]
+        per_query, cpu, feat_q, ok, best_inliers = [], [], [], 0, []
         sums: dict[str, list[float]] = {"global": [], "fine": [], "score": []}
         for i, s in enumerate(SEQS):
             other = SEQS[(i + 1) % len(SEQS)]
             keys = [(s, f) for f in range(1, 10)] + [(other, 0)]
-            m = turn("yaw180", 0)
+            m = turn(qmode, i)
             q = raw[(s, 0)] @ m[:3, :3].T
             ts, cs = [], []
             for _ in range(args.repeats):
@@ -218,16 +241,56 @@ def main() -> None:
             truth = np.linalg.inv(poses[bs][bf]) @ poses[s][0] @ np.linalg.inv(m)
             rot, trans = errors(res[best].transform, truth)
             ok += rot < 1.0 and trans < 0.2
+            best_inliers.append(res[best].inliers)
         p50 = float(np.median(per_query))
-        print(f"| {name} | {stats(per_query)} | {np.median(cpu):.1f} | {np.median(feat_q):.1f} | "
+        print(f"| {name} | {qmode} | {stats(per_query)} | {np.median(cpu):.1f} | "
+              f"{np.median(feat_q):.1f} | "
               f"{' / '.join(f'{np.median(v):.1f}' for v in sums.values())} | "
-              f"{ok}/{len(SEQS)} | {'met' if p50 <= 40 else 'NOT met'} |")
+              f"{ok}/{len(SEQS)} | {np.median(best_inliers):.0f} | "
+              f"{'met' if p50 <= 40 else 'NOT met'} |")
         results[f"verify10_ms/{name}"] = {
             "p50": p50, "p90": float(np.percentile(per_query, 90)), "cpu_p50": float(np.median(cpu)),
             "query_features_p50": float(np.median(feat_q)), "pose_ok": ok / len(SEQS),
+            "best_inliers_p50": float(np.median(best_inliers)),
         }
+    if args.wide:
+        results["wide"] = wide_grid_table(raw, poses)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
+
+
+def wide_grid_table(raw: dict, poses: dict) -> dict:
+    """The voxel grid levelled to each scan's ground (the default) against the axis-aligned
+    grid (``level_min_tilt=None``, before issue 12) on 60 KITTI pairs 3-9 frames apart: the 18
+    pairs of the main table are too few to tell the two apart at the 0.5 m success cut."""
+    pairs = [(s, a, b) for s in SEQS for a in range(0, 10, 2) for b in range(a + 3, 10, 2)]
+    print(f"\n| grid ({len(pairs)} pairs) | rotation | fine step | success | rot err deg p50 | "
+          "trans err m p50 / mean | inliers mean | fitness p50 |\n|---|---|---|---|---|---|---|---|")
+    out = {}
+    for mode in ("none", "so3"):
+        for fine in ("none", "GICP"):
+            for name, level in (("axis-aligned", None), ("levelled (default)", 0.0)):
+                vcfg = RegistrationConfig(fine_method=fine, level_min_tilt=level)
+                targets = {k: prepare(v, vcfg) for k, v in raw.items()}
+                err, inl, fit = [], [], []
+                for i, (s, a, b) in enumerate(pairs):
+                    m = turn(mode, i)
+                    truth = np.linalg.inv(poses[s][b]) @ poses[s][a] @ np.linalg.inv(m)
+                    t = targets[(s, b)]
+                    res = register(prepare(raw[(s, a)] @ m[:3, :3].T, vcfg),
+                                   RegCloud(t.points, t.normals, t.keypoints, t.features, t.voxel),
+                                   vcfg)
+                    err.append(errors(res.transform, truth))
+                    inl.append(res.inliers)
+                    fit.append(res.fitness)
+                e = np.array(err)
+                ok = int(((e[:, 0] < 2.0) & (e[:, 1] < 0.5)).sum())
+                print(f"| {name} | {mode} | {fine} | {ok}/{len(pairs)} | {np.median(e[:, 0]):.2f} | "
+                      f"{np.median(e[:, 1]):.3f} / {e[:, 1].mean():.3f} | {np.mean(inl):.1f} | "
+                      f"{np.median(fit):.3f} |")
+                out[f"{name}/{mode}/{fine}"] = {"ok": ok / len(pairs),
+                                                "inliers_mean": float(np.mean(inl))}
+    return out
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ leaves in place.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,8 +59,23 @@ class RegCloud:
 
     @property
     def keypoint_xyz(self) -> np.ndarray:
-        """(K, 3) float64 coordinates of the keypoints."""
-        return np.asarray(self.points[self.keypoints], dtype=np.float64)
+        """(K, 3) float64 coordinates of the keypoints (computed once, cached)."""
+        hit = self._cache.get("keypoint_xyz")
+        if hit is None:
+            hit = np.ascontiguousarray(self.points[self.keypoints], dtype=np.float64)
+            self._cache["keypoint_xyz"] = hit
+        return hit
+
+    @property
+    def feature_norms(self) -> np.ndarray:
+        """(K,) float32 squared norms of the descriptors (cached: a query's serve every
+        candidate's matching)."""
+        hit = self._cache.get("feature_norms")
+        if hit is None:
+            f = np.asarray(self.features, dtype=np.float32)
+            hit = (f * f).sum(1)
+            self._cache["feature_norms"] = hit
+        return hit
 
     def to_compact(self) -> dict[str, np.ndarray]:
         """Arrays for storage: int16 points (1 cm), int8 normals, uint8 features, int16 indices.
@@ -330,6 +346,48 @@ def compute_fpfh(
     return (acc.reshape(-1, FPFH_DIM) + spfh[query]).astype(np.float32)
 
 
+# The ground fit that levels the voxel grid: a strided sample of the raw points (the sensor's
+# order, so a turned copy of a scan samples the same points), seeded RANSAC triples.
+_PLANE_SAMPLE = 3000
+_PLANE_TRIPLES = 150
+_PLANE_THRESHOLD = 0.15  # metres; ground returns of a spinning LiDAR are within a few cm
+
+
+def ground_normal(pts: np.ndarray, min_r2: float, max_r2: float) -> np.ndarray | None:
+    """Unit normal of the cloud's largest plane (the ground for a vehicle), towards the sensor.
+
+    A strided sample of the points (in their given order, which a rotation of the cloud keeps,
+    so a turned copy fits the same points) within the crop, seeded RANSAC over triples and two
+    least-squares refits (:func:`kernels.plane_ransac`); ~0.5 ms. None when no plane holds a
+    fifth of the sample.
+    """
+    stride = max(1, len(pts) // _PLANE_SAMPLE)
+    sample = pts[::stride]
+    r2 = np.einsum("ij,ij->i", sample, sample)
+    sample = np.ascontiguousarray(sample[(r2 >= min_r2) & (r2 <= max_r2)])
+    if len(sample) < 10:
+        return None
+    triples = np.random.default_rng(0).integers(0, len(sample), size=(_PLANE_TRIPLES, 3))
+    plane, count = kernels.plane_ransac(sample, triples, _PLANE_THRESHOLD)
+    if count < 0.2 * len(sample):
+        return None
+    normal = plane[:3] if plane[3] >= 0 else -plane[:3]  # the sensor (origin) on the + side
+    return normal / np.linalg.norm(normal)
+
+
+def levelling_rotation(normal: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3x3) taking the unit ``normal`` to +z (Rodrigues)."""
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(normal, z)
+    s = float(np.linalg.norm(axis))
+    c = float(normal @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
+
+
 def prepare_for_registration(
     xyz: np.ndarray,
     voxel: float = 1.0,
@@ -339,8 +397,17 @@ def prepare_for_registration(
     normal_radius: float | None = None,
     feature_radius: float | None = None,
     max_keypoints: int = 1000,
+    level_min_tilt: float | None = 0.0,
+    on_points: Callable[[np.ndarray], None] | None = None,
 ) -> RegCloud:
     """Downsample a cloud and compute its normals and FPFH keypoint descriptors, once.
+
+    The voxel grid is laid out in the cloud's levelled frame (its ground plane's normal as z,
+    :func:`ground_normal`) when the ground is tilted more than ``level_min_tilt`` degrees,
+    and the results are turned back into the cloud's frame: FPFH is rotation invariant, but
+    the voxel means it is computed on are not (an axis-aligned grid cuts tilted poles and
+    walls differently), so a tilted copy of a scan is cut as its upright original is, up to
+    a turn of the grid about the vertical. See bench/registration.py for the effect.
 
     Args:
         xyz: (N, 3) or (N, 4) points in the cloud's own (sensor) frame, metres.
@@ -352,6 +419,12 @@ def prepare_for_registration(
         feature_radius: FPFH radius in metres (default 3 * voxel; see bench/registration.py).
         max_keypoints: how many points carry descriptors: the least planar ones, because
             bare ground and walls all look alike to FPFH and only add false matches.
+        level_min_tilt: degrees; a ground tilted more than this gets the levelled grid
+            (0, the default: every cloud with a ground plane; None: always axis-aligned, the
+            behaviour before).
+        on_points: called with the cloud's final (N, 3) float32 points (``RegCloud.points``)
+            just before the FPFH, the longest compiled step (no GIL): a caller can build other
+            structures on them meanwhile (verify_candidates: small_gicp's, which hold the GIL).
 
     Returns:
         A :class:`RegCloud`.
@@ -362,15 +435,26 @@ def prepare_for_registration(
     pts = check_points(xyz, "cloud")
     if not voxel > 0:
         raise RegistrationInputError(f"voxel must be positive, got {voxel}")
-    pts = kernels.crop_range(
-        pts, min_range * min_range, np.inf if max_range is None else max_range * max_range
-    )
-    if len(pts) < _MIN_POINTS:
+    if level_min_tilt is not None and not 0.0 <= level_min_tilt <= 180.0:
         raise RegistrationInputError(
-            f"cloud: {len(pts)} points within {min_range}-{max_range} m of the origin, "
+            f"level_min_tilt must be None or 0-180 degrees, got {level_min_tilt}"
+        )
+    min_r2 = min_range * min_range
+    max_r2 = np.inf if max_range is None else max_range * max_range
+    level = None
+    if level_min_tilt is not None:
+        normal = ground_normal(pts, min_r2, max_r2)
+        if normal is not None and np.degrees(np.arccos(np.clip(normal[2], -1, 1))) > level_min_tilt:
+            level = levelling_rotation(normal)
+            pts = pts @ level.T  # levelled frame; turned back at the end
+    # Crop and voxel means in one compiled pass (kernels.crop_voxel_means: a hash of the voxel
+    # keys instead of sorting every point), equal to crop_range + voxel_downsample (tested).
+    down, kept = kernels.crop_voxel_means(pts, min_r2, max_r2, 1.0 / float(voxel))
+    if kept < _MIN_POINTS:
+        raise RegistrationInputError(
+            f"cloud: {kept} points within {min_range}-{max_range} m of the origin, "
             f"registration needs at least {_MIN_POINTS}"
         )
-    down = voxel_downsample(pts, voxel)
     if len(down) < _MIN_POINTS:
         raise RegistrationInputError(
             f"cloud: {len(down)} occupied {voxel} m voxels, registration needs at least {_MIN_POINTS}"
@@ -391,9 +475,15 @@ def prepare_for_registration(
     if nrad > radius:
         d = down[pairs[:, 1]] - down[pairs[:, 0]]
         pairs = pairs[np.einsum("ij,ij->i", d, d) <= radius * radius]
+    # back to the cloud's own frame (row vectors: p = p_level @ L); FPFH is frame-free
+    points32 = (down if level is None else down @ level).astype(np.float32)
+    if on_points is not None:
+        on_points(points32)
     feats = compute_fpfh(down, normals, tree, radius, query=kp, pairs=pairs)
+    if level is not None:
+        normals = normals @ level
     cloud = RegCloud(
-        points=down.astype(np.float32),
+        points=points32,
         normals=normals.astype(np.float32),
         keypoints=kp.astype(np.int32),
         features=feats,

@@ -20,6 +20,8 @@ import small_gicp
 
 from registration.features import RegCloud
 
+GICP_NEIGHBOURS = 10  # neighbours of a point's covariance and normal
+
 
 @dataclass(frozen=True)
 class FineResult:
@@ -30,22 +32,27 @@ class FineResult:
     converged: bool
 
 
+def gicp_structures(points: np.ndarray, k: int = GICP_NEIGHBOURS) -> tuple[small_gicp.PointCloud, small_gicp.KdTree]:
+    """small_gicp's PointCloud (with covariances and normals) and k-d tree of (N, 3) points."""
+    pc = small_gicp.PointCloud(np.asarray(points, dtype=np.float64))
+    tree = small_gicp.KdTree(pc)
+    # Normals and covariances from one neighbour search: PLANE_ICP reads the normals of
+    # the target, GICP the covariances of both sides.
+    small_gicp.estimate_normals_covariances(pc, tree, k)
+    return pc, tree
+
+
 def _gicp_cloud(cloud: RegCloud, k: int) -> tuple[small_gicp.PointCloud, small_gicp.KdTree]:
-    """The cloud's small_gicp PointCloud (with covariances and normals) and k-d tree, cached."""
+    """The cloud's :func:`gicp_structures`, cached on it."""
     key = f"gicp:{k}"
     hit = cloud._cache.get(key)
     if hit is None:
-        pc = small_gicp.PointCloud(np.asarray(cloud.points, dtype=np.float64))
-        tree = small_gicp.KdTree(pc)
-        # Normals and covariances from one neighbour search: PLANE_ICP reads the normals of
-        # the target, GICP the covariances of both sides.
-        small_gicp.estimate_normals_covariances(pc, tree, k)
-        hit = (pc, tree)
+        hit = gicp_structures(cloud.points, k)
         cloud._cache[key] = hit
     return hit
 
 
-def prepare_target(cloud: RegCloud, method: str = "GICP", covariance_k: int = 10) -> None:
+def prepare_target(cloud: RegCloud, method: str = "GICP", covariance_k: int = GICP_NEIGHBOURS) -> None:
     """Build ``cloud``'s small_gicp structures now (before threads share it as a target)."""
     if method != "none":
         _gicp_cloud(cloud, covariance_k)
@@ -59,7 +66,7 @@ def fine_align(
     method: str = "GICP",
     max_correspondence_distance: float = 2.0,
     max_iterations: int = 20,
-    covariance_k: int = 10,
+    covariance_k: int = GICP_NEIGHBOURS,
 ) -> FineResult:
     """Refine ``init`` (source -> target) by GICP or point-to-plane ICP.
 

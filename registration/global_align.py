@@ -3,9 +3,9 @@
 No initial guess is used, so the result does not depend on the relative rotation of the two
 clouds (any yaw, any tilt). Steps:
 
-1. Mutual nearest neighbours in FPFH space (one BLAS product for the cross terms and one
-   compiled pass for both directions' minima: with ~1000 keypoints a side this beats a 33-d
-   k-d tree here).
+1. Mutual nearest neighbours in FPFH space (one BLAS product for the cross terms, a compiled
+   pass for the distances and the column minima, numpy's SIMD argmin for the row minima: with
+   ~1000 keypoints a side this beats a 33-d k-d tree here).
 2. Pairwise length consistency: two true correspondences keep their distance under a rigid
    motion. The binary compatibility matrix, squared (SC^2, Chen et al., CVPR 2022), ranks the
    correspondences by how many others agree with them *and* with each other, which is far more
@@ -21,6 +21,7 @@ Everything is deterministic given ``seed`` (numpy's PCG64 for the RANSAC samples
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,14 +48,26 @@ class GlobalResult:
 
 
 def mutual_matches(
-    fa: np.ndarray, fb: np.ndarray, max_matches: int, *, reference: bool = False
+    fa: np.ndarray, fb: np.ndarray, max_matches: int, *, reference: bool = False,
+    fb_norms: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours between two descriptor sets (squared L2).
 
-    One BLAS product gives the cross terms; the compiled :func:`kernels.mutual_nn` then finds
-    the nearest neighbours both ways and each row's second nearest in one pass, instead of the
-    dense distance matrix, two ``argmin`` passes and a row copy of the numpy form
-    (``reference=True``; the two are tested to give the same matches in the same order).
+    One BLAS product gives the cross terms; :func:`kernels.distances_and_column_nn` turns them
+    into distances in place and finds each column's nearest row (four rows a pass, so the
+    compare-selects vectorise), and numpy's SIMD ``argmin(axis=1)`` each row's nearest column.
+    The second-nearest distances of Lowe's ratio are only needed when more than
+    ``max_matches`` mutual pairs must be cut, and then only for those rows. About twice as fast
+    as the one-pass branchy loop it replaces (1.6-1.8 -> 0.85 ms for 1000 x 1000 after the
+    0.9 ms product); ``reference=True`` is the numpy form, tested to give the same matches in
+    the same order.
+
+    Args:
+        fa, fb: (A, D), (B, D) descriptors.
+        max_matches: most pairs returned.
+        reference: the dense numpy form.
+        fb_norms: optional precomputed ``(fb * fb).sum(1)`` in float32 (the query's, shared by
+            all candidates).
 
     Returns:
         (ia, ib): index arrays of equal length, the ``max_matches`` with the best ratio of
@@ -65,12 +78,18 @@ def mutual_matches(
     fa = np.asarray(fa, dtype=np.float32)
     fb = np.asarray(fb, dtype=np.float32)
     na = (fa * fa).sum(1)
-    nb = (fb * fb).sum(1)
-    ab, best, second, ba = kernels.mutual_nn(fa @ fb.T, na, nb)
+    nb = (fb * fb).sum(1) if fb_norms is None else fb_norms
+    d = fa @ fb.T  # a fresh array: overwritten with the distances
+    ba = kernels.distances_and_column_nn(d, na, nb)
+    ab = np.argmin(d, axis=1)
     ia = np.nonzero(ba[ab] == np.arange(len(fa)))[0]
     ib = ab[ia]
     if len(ia) > max_matches:
-        ratio = np.maximum(best[ia], 0) / np.maximum(second[ia], 1e-12)
+        rows = d[ia]
+        best = rows[np.arange(len(ia)), ib]
+        rows[np.arange(len(ia)), ib] = np.inf
+        second = rows.min(axis=1)
+        ratio = np.maximum(best, 0) / np.maximum(second, 1e-12)
         order = np.argsort(ratio, kind="stable")[:max_matches]
         ia, ib = ia[order], ib[order]
     return ia, ib
@@ -101,31 +120,23 @@ def _mutual_matches_numpy(
 def kabsch(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
     """Least-squares rigid transforms for batches: src, tgt (..., n, 3), weights (..., n).
 
-    Batched ``matmul`` rather than ``einsum`` (whose generic loops cost ~3x on these small
-    shapes); :func:`_kabsch_einsum` is the reference it is tested against.
+    Compiled (:func:`kernels.kabsch_batch`: Horn's quaternion instead of numpy's batched SVD,
+    whose per-call and per-matrix overheads made the ~4 calls a candidate cost ~1.5 ms);
+    :func:`_kabsch_einsum` is the reference it is tested against (to 1e-9).
 
     Returns:
         (..., 4, 4) float64 transforms with ``tgt ~ R @ src + t``; reflections are excluded.
     """
     src = np.asarray(src, dtype=np.float64)
     tgt = np.asarray(tgt, dtype=np.float64)
-    if w is None:
-        w = np.ones(src.shape[:-1])
-    w = w / np.maximum(w.sum(-1, keepdims=True), 1e-12)
-    wc = w[..., None, :]  # (..., 1, n)
-    cs = (wc @ src)[..., 0, :]
-    ct = (wc @ tgt)[..., 0, :]
-    h = np.swapaxes((src - cs[..., None, :]) * w[..., :, None], -1, -2) @ (tgt - ct[..., None, :])
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(u @ vt))
-    v = np.swapaxes(vt, -1, -2).copy()
-    v[..., :, 2] *= d[..., None]  # V diag(1, 1, d)
-    r = v @ np.swapaxes(u, -1, -2)
-    out = np.zeros(h.shape[:-2] + (4, 4))
-    out[..., :3, :3] = r
-    out[..., :3, 3] = ct - (r @ cs[..., :, None])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
+    lead, n = src.shape[:-2], src.shape[-2]
+    ww = np.ones(src.shape[:-1]) if w is None else np.asarray(w, dtype=np.float64)
+    out = kernels.kabsch_batch(
+        np.ascontiguousarray(src.reshape(-1, n, 3)),
+        np.ascontiguousarray(tgt.reshape(-1, n, 3)),
+        np.ascontiguousarray(np.broadcast_to(ww, src.shape[:-1]).reshape(-1, n)),
+    )
+    return out.reshape(lead + (4, 4))
 
 
 def _kabsch_einsum(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
@@ -178,6 +189,8 @@ def estimate(
     consensus: int = 24,
     ransac_samples: int = 400,
     seed: int = 0,
+    tgt_norms: np.ndarray | None = None,
+    reference: bool = False,
 ) -> GlobalResult:
     """Estimate the source -> target rigid transform from keypoints and their descriptors.
 
@@ -193,19 +206,56 @@ def estimate(
         consensus: size of a seed's consensus set.
         ransac_samples: random 3-point samples drawn (the compatible ones are fitted).
         seed: seed of the random samples.
+        tgt_norms: optional ``(tgt_feat ** 2).sum(1)`` in float32, shared by a query's
+            candidates (see :func:`mutual_matches`).
+        reference: every step in numpy (the dense form of :func:`mutual_matches`, then
+            :func:`_consensus_numpy` with the SVD Kabsch) instead of the compiled path whose
+            steps 2-4 are one call, :func:`kernels.consensus_estimate` (no GIL, so
+            verification threads overlap, and none of the ~60 numpy calls a candidate); the
+            two are tested equal (same inliers and matches, transforms within 1e-9).
 
     Returns:
         A :class:`GlobalResult`; with fewer than 3 correspondences it is the identity with 0
         inliers (a failed verification, not an error: unrelated clouds are expected).
     """
-    ia, ib = mutual_matches(src_feat, tgt_feat, max_matches)
+    ia, ib = mutual_matches(src_feat, tgt_feat, max_matches, fb_norms=tgt_norms, reference=reference)
     m = len(ia)
     s = np.asarray(src_pts, dtype=np.float64)[ia]
     t = np.asarray(tgt_pts, dtype=np.float64)[ib]
     if m < 3:
         return GlobalResult(np.eye(4), 0, m, ia, ib)
+    tri = _triples(m, ransac_samples, seed)
+    if reference:
+        best, inliers = _consensus_numpy(s, t, float(inlier_threshold), n_seeds, consensus, tri)
+    else:
+        best, inliers = kernels.consensus_estimate(
+            s, t, float(inlier_threshold), int(n_seeds), int(consensus), tri
+        )
+    return GlobalResult(best, int(inliers), m, ia, ib)
 
-    compat = kernels.length_compatibility(s, t, float(inlier_threshold))
+
+@functools.lru_cache(maxsize=256)
+def _triples(m: int, samples: int, seed: int) -> np.ndarray:
+    """The RANSAC samples: ``samples`` random index triples below ``m`` (numpy's PCG64).
+
+    Cached (read-only): they depend on nothing else, and a generator costs ~0.3 ms to seed,
+    a tenth of a candidate's compiled global step.
+    """
+    if samples <= 0:
+        out = np.zeros((0, 3), dtype=np.int64)
+    else:
+        out = np.random.default_rng(seed).integers(0, m, size=(samples, 3))
+    out.flags.writeable = False
+    return out
+
+
+def _consensus_numpy(
+    s: np.ndarray, t: np.ndarray, inlier_threshold: float, n_seeds: int, consensus: int,
+    tri: np.ndarray,
+) -> tuple[np.ndarray, int]:
+    """The numpy reference of :func:`kernels.consensus_estimate` (steps 2-4 of the module)."""
+    m = len(s)
+    compat = _compatibility(s, t, inlier_threshold)
     sc2 = compat * (compat @ compat)  # common compatible neighbours of each compatible pair
     score = sc2.sum(1)
 
@@ -220,21 +270,17 @@ def estimate(
 
     # RANSAC on compatible triples: cheap insurance where SC^2 ranks a repetitive structure
     # (a long straight wall, a row of poles) above the true overlap.
-    tri = np.zeros((0, 3), dtype=np.int64)
-    if ransac_samples > 0:
-        rng = np.random.default_rng(seed)
-        tri = rng.integers(0, m, size=(ransac_samples, 3))
-        ok = (
-            (compat[tri[:, 0], tri[:, 1]] > 0)
-            & (compat[tri[:, 1], tri[:, 2]] > 0)
-            & (compat[tri[:, 0], tri[:, 2]] > 0)
-        )
-        tri = tri[ok]
-    hyps = [kabsch(s[sets], t[sets], wts)]
+    ok = (
+        (compat[tri[:, 0], tri[:, 1]] > 0)
+        & (compat[tri[:, 1], tri[:, 2]] > 0)
+        & (compat[tri[:, 0], tri[:, 2]] > 0)
+    )
+    tri = tri[ok]
+    hyps = [_kabsch_einsum(s[sets], t[sets], wts.astype(np.float64))]
     if len(tri):
-        hyps.append(kabsch(s[tri], t[tri]))
+        hyps.append(_kabsch_einsum(s[tri], t[tri]))
     hyps_all = np.concatenate(hyps, axis=0)
-    counts = kernels.count_inliers(np.ascontiguousarray(hyps_all), s, t, float(inlier_threshold))
+    counts = _count_inliers(hyps_all, s, t, inlier_threshold)
     best = hyps_all[int(np.argmax(counts))]
 
     # Refit on the inliers: first at the threshold, then at two thirds of it.
@@ -242,6 +288,6 @@ def estimate(
         res = np.linalg.norm(s @ best[:3, :3].T + best[:3, 3] - t, axis=1)
         inl = res < thr
         if inl.sum() >= 3:
-            best = kabsch(s[inl], t[inl])
+            best = _kabsch_einsum(s[inl], t[inl])
     res = np.linalg.norm(s @ best[:3, :3].T + best[:3, 3] - t, axis=1)
-    return GlobalResult(best, int((res < inlier_threshold).sum()), m, ia, ib)
+    return best, int((res < inlier_threshold).sum())

@@ -4,6 +4,13 @@ Each is the same arithmetic as the numpy reference in :mod:`registration.feature
 pass over the pair list, without the (P, 3) temporaries, bincounts and the sparse product that
 made a query's features cost ~25 ms; ``tests/registration/test_kernels.py`` holds them equal to
 the reference. ``nogil`` lets verification threads run them side by side.
+
+The global step's loops live here too (issue 12): the matching distances
+(:func:`distances_and_column_nn`), the whole consensus stage in one call
+(:func:`consensus_estimate`: length compatibility, SC^2 by bitsets, consensus sets, Kabsch by
+Horn's quaternion, inlier counts and refits), and the ground-plane fit that levels the voxel
+grid (:func:`plane_ransac`) with the fused crop + voxel means (:func:`crop_voxel_means`);
+``tests/registration/test_fast_paths.py`` holds each equal to its numpy reference.
 """
 
 from __future__ import annotations
@@ -214,42 +221,70 @@ def length_compatibility(src, tgt, threshold):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def mutual_nn(gram, na, nb):  # pragma: no cover - compiled
-    """Nearest neighbours both ways in one pass over the (A, B) float32 squared distances
-    ``(na[a] + nb[b]) - 2 gram[a, b]``, the same float32 arithmetic as
-    :func:`global_align._mutual_matches_numpy` (``x + x`` is ``2 x`` exactly, and keeps float32
-    where a ``2.0`` literal would widen to float64).
+def distances_and_column_nn(gram, na, nb):  # pragma: no cover - compiled
+    """Overwrite ``gram`` (A, B) float32 with the squared distances ``(na[a] + nb[b]) - 2
+    gram[a, b]`` (float32, the arithmetic of :func:`global_align._mutual_matches_numpy`) and
+    return each column's first minimum (B,) int64, as ``np.argmin(d, axis=0)``.
 
-    Returns (ab (A,) int64, best (A,) float32, second (A,) float32, ba (B,) int64): each row's
-    first minimum, its value, the least value elsewhere in the row (inf for one column), and
-    each column's first minimum, as ``np.argmin`` breaks ties.
+    Rows are taken four at a time (a one-row loop with the row minima in the same pass was
+    branchy and ~5x slower), so each column's running minimum is loaded and
+    stored once per four rows and the per-column compare-selects vectorise; ties keep the
+    lower row (``<=`` within a block, ``<`` against earlier blocks). The row minima are then
+    numpy's SIMD ``argmin(axis=1)`` over the distances left in ``gram``.
     """
     n_a, n_b = gram.shape
-    ab = np.zeros(n_a, np.int64)
-    best = np.full(n_a, np.inf, np.float32)
-    second = np.full(n_a, np.inf, np.float32)
-    ba = np.zeros(n_b, np.int64)
     col = np.full(n_b, np.inf, np.float32)
-    for a in range(n_a):
-        bst = np.float32(np.inf)
-        snd = np.float32(np.inf)
-        arg = 0
+    ba = np.zeros(n_b, np.int32)
+    a = 0
+    while a + 4 <= n_a:
+        r0 = gram[a]
+        r1 = gram[a + 1]
+        r2 = gram[a + 2]
+        r3 = gram[a + 3]
+        n0 = na[a]
+        n1 = na[a + 1]
+        n2 = na[a + 2]
+        n3 = na[a + 3]
         for b in range(n_b):
-            g = gram[a, b]
-            v = (na[a] + nb[b]) - (g + g)
-            if v < bst:
-                snd = bst
-                bst = v
-                arg = b
-            elif v < snd:
-                snd = v
-            if v < col[b]:
-                col[b] = v
+            x = nb[b]
+            g0 = r0[b]
+            g1 = r1[b]
+            g2 = r2[b]
+            g3 = r3[b]
+            v0 = (n0 + x) - (g0 + g0)
+            v1 = (n1 + x) - (g1 + g1)
+            v2 = (n2 + x) - (g2 + g2)
+            v3 = (n3 + x) - (g3 + g3)
+            r0[b] = v0
+            r1[b] = v1
+            r2[b] = v2
+            r3[b] = v3
+            le01 = v0 <= v1
+            m01 = v0 if le01 else v1
+            i01 = 0 if le01 else 1
+            le23 = v2 <= v3
+            m23 = v2 if le23 else v3
+            i23 = 2 if le23 else 3
+            le = m01 <= m23
+            m = m01 if le else m23
+            i = i01 if le else i23
+            c = col[b]
+            lt = m < c
+            col[b] = m if lt else c
+            ba[b] = (a + i) if lt else ba[b]
+        a += 4
+    while a < n_a:  # the last rows, one at a time
+        r0 = gram[a]
+        n0 = na[a]
+        for b in range(n_b):
+            g0 = r0[b]
+            v0 = (n0 + nb[b]) - (g0 + g0)
+            r0[b] = v0
+            if v0 < col[b]:
+                col[b] = v0
                 ba[b] = a
-        ab[a] = arg
-        best[a] = bst
-        second[a] = snd
-    return ab, best, second, ba
+        a += 1
+    return ba.astype(np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -485,3 +520,547 @@ def voxel_means(points, keys, order):  # pragma: no cover - compiled
         out[m, 2] = sz / c
         m += 1
     return out[:m]
+
+
+@numba.njit(cache=True, nogil=True)
+def _horn_rotation(h, r):  # pragma: no cover - compiled
+    """Write into ``r`` (3x3) the proper rotation maximising trace(R H), the Kabsch solution
+    for the cross-covariance ``h`` = sum w (s - cs)(t - ct)^T: Horn's (1987) unit
+    quaternion, the eigenvector of the largest eigenvalue of a symmetric 4x4 built from ``h``,
+    found by cyclic Jacobi rotations. The same optimum as the SVD with the reflection fix
+    (``V diag(1, 1, d) U^T``) wherever that optimum is unique, at a fraction of a LAPACK call's
+    cost (which, per 3x3, is ~3 us of workspace queries and copies)."""
+    sxx, sxy, sxz = h[0, 0], h[0, 1], h[0, 2]
+    syx, syy, syz = h[1, 0], h[1, 1], h[1, 2]
+    szx, szy, szz = h[2, 0], h[2, 1], h[2, 2]
+    a = np.empty((4, 4))
+    a[0, 0] = sxx + syy + szz
+    a[0, 1] = syz - szy
+    a[0, 2] = szx - sxz
+    a[0, 3] = sxy - syx
+    a[1, 1] = sxx - syy - szz
+    a[1, 2] = sxy + syx
+    a[1, 3] = szx + sxz
+    a[2, 2] = -sxx + syy - szz
+    a[2, 3] = syz + szy
+    a[3, 3] = -sxx - syy + szz
+    for i in range(4):
+        for j in range(i):
+            a[i, j] = a[j, i]
+    v = np.zeros((4, 4))
+    for i in range(4):
+        v[i, i] = 1.0
+    for _sweep in range(50):  # converges in 4-6 sweeps
+        off = 0.0
+        diag = 0.0
+        for i in range(4):
+            diag += a[i, i] * a[i, i]
+            for j in range(i + 1, 4):
+                off += a[i, j] * a[i, j]
+        if off <= 1e-32 * diag or off == 0.0:
+            break
+        for p in range(3):
+            for q in range(p + 1, 4):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(4):
+                    akp = a[k, p]
+                    akq = a[k, q]
+                    a[k, p] = c * akp - s * akq
+                    a[k, q] = s * akp + c * akq
+                for k in range(4):
+                    apk = a[p, k]
+                    aqk = a[q, k]
+                    a[p, k] = c * apk - s * aqk
+                    a[q, k] = s * apk + c * aqk
+                for k in range(4):
+                    vkp = v[k, p]
+                    vkq = v[k, q]
+                    v[k, p] = c * vkp - s * vkq
+                    v[k, q] = s * vkp + c * vkq
+    top = 0
+    for i in range(1, 4):
+        if a[i, i] > a[top, top]:
+            top = i
+    q0, q1, q2, q3 = v[0, top], v[1, top], v[2, top], v[3, top]
+    nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    q0 /= nq
+    q1 /= nq
+    q2 /= nq
+    q3 /= nq
+    r[0, 0] = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
+    r[0, 1] = 2.0 * (q1 * q2 - q0 * q3)
+    r[0, 2] = 2.0 * (q1 * q3 + q0 * q2)
+    r[1, 0] = 2.0 * (q1 * q2 + q0 * q3)
+    r[1, 1] = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
+    r[1, 2] = 2.0 * (q2 * q3 - q0 * q1)
+    r[2, 0] = 2.0 * (q1 * q3 - q0 * q2)
+    r[2, 1] = 2.0 * (q2 * q3 + q0 * q1)
+    r[2, 2] = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+
+
+@numba.njit(cache=True, nogil=True)
+def kabsch_batch(src, tgt, w):  # pragma: no cover - compiled
+    """Weighted least-squares rigid transforms of a batch: src, tgt (H, n, 3), w (H, n), all
+    float64; returns (H, 4, 4) with ``tgt ~ R @ src + t``, reflections excluded.
+
+    The problem of :func:`global_align._kabsch_einsum` (weights normalised to sum 1, weighted
+    centroids, the cross-covariance), its rotation by :func:`_horn_rotation` instead of a
+    LAPACK SVD (~3 us each, a few hundred hypotheses a candidate), without the ~20 numpy calls
+    a batch, and without the GIL, so verification threads overlap; tested equal to 1e-9.
+    """
+    n_h = src.shape[0]
+    n = src.shape[1]
+    out = np.zeros((n_h, 4, 4))
+    h = np.empty((3, 3))
+    rot = np.empty((3, 3))
+    for k in range(n_h):
+        tot = 0.0
+        for i in range(n):
+            tot += w[k, i]
+        tot = max(tot, 1e-12)
+        cs0 = cs1 = cs2 = ct0 = ct1 = ct2 = 0.0
+        for i in range(n):
+            wi = w[k, i] / tot
+            cs0 += wi * src[k, i, 0]
+            cs1 += wi * src[k, i, 1]
+            cs2 += wi * src[k, i, 2]
+            ct0 += wi * tgt[k, i, 0]
+            ct1 += wi * tgt[k, i, 1]
+            ct2 += wi * tgt[k, i, 2]
+        h[:, :] = 0.0
+        for i in range(n):
+            wi = w[k, i] / tot
+            a0 = (src[k, i, 0] - cs0) * wi
+            a1 = (src[k, i, 1] - cs1) * wi
+            a2 = (src[k, i, 2] - cs2) * wi
+            b0 = tgt[k, i, 0] - ct0
+            b1 = tgt[k, i, 1] - ct1
+            b2 = tgt[k, i, 2] - ct2
+            h[0, 0] += a0 * b0
+            h[0, 1] += a0 * b1
+            h[0, 2] += a0 * b2
+            h[1, 0] += a1 * b0
+            h[1, 1] += a1 * b1
+            h[1, 2] += a1 * b2
+            h[2, 0] += a2 * b0
+            h[2, 1] += a2 * b1
+            h[2, 2] += a2 * b2
+        _horn_rotation(h, rot)
+        out[k, :3, :3] = rot
+        out[k, 0, 3] = ct0 - (out[k, 0, 0] * cs0 + out[k, 0, 1] * cs1 + out[k, 0, 2] * cs2)
+        out[k, 1, 3] = ct1 - (out[k, 1, 0] * cs0 + out[k, 1, 1] * cs1 + out[k, 1, 2] * cs2)
+        out[k, 2, 3] = ct2 - (out[k, 2, 0] * cs0 + out[k, 2, 1] * cs1 + out[k, 2, 2] * cs2)
+        out[k, 3, 3] = 1.0
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _kabsch_indexed(src, tgt, idx, w, out):  # pragma: no cover - compiled
+    """:func:`kabsch_batch` for one problem given as rows ``idx`` of src/tgt (M, 3) with
+    weights ``w`` (len(idx),), written into ``out`` (4, 4)."""
+    n = idx.shape[0]
+    tot = 0.0
+    for i in range(n):
+        tot += w[i]
+    tot = max(tot, 1e-12)
+    cs0 = cs1 = cs2 = ct0 = ct1 = ct2 = 0.0
+    for i in range(n):
+        wi = w[i] / tot
+        r = idx[i]
+        cs0 += wi * src[r, 0]
+        cs1 += wi * src[r, 1]
+        cs2 += wi * src[r, 2]
+        ct0 += wi * tgt[r, 0]
+        ct1 += wi * tgt[r, 1]
+        ct2 += wi * tgt[r, 2]
+    h = np.zeros((3, 3))
+    for i in range(n):
+        wi = w[i] / tot
+        r = idx[i]
+        a0 = (src[r, 0] - cs0) * wi
+        a1 = (src[r, 1] - cs1) * wi
+        a2 = (src[r, 2] - cs2) * wi
+        b0 = tgt[r, 0] - ct0
+        b1 = tgt[r, 1] - ct1
+        b2 = tgt[r, 2] - ct2
+        h[0, 0] += a0 * b0
+        h[0, 1] += a0 * b1
+        h[0, 2] += a0 * b2
+        h[1, 0] += a1 * b0
+        h[1, 1] += a1 * b1
+        h[1, 2] += a1 * b2
+        h[2, 0] += a2 * b0
+        h[2, 1] += a2 * b1
+        h[2, 2] += a2 * b2
+    rot = np.empty((3, 3))
+    _horn_rotation(h, rot)
+    out[:, :] = 0.0
+    out[:3, :3] = rot
+    out[0, 3] = ct0 - (rot[0, 0] * cs0 + rot[0, 1] * cs1 + rot[0, 2] * cs2)
+    out[1, 3] = ct1 - (rot[1, 0] * cs0 + rot[1, 1] * cs1 + rot[1, 2] * cs2)
+    out[2, 3] = ct2 - (rot[2, 0] * cs0 + rot[2, 1] * cs1 + rot[2, 2] * cs2)
+    out[3, 3] = 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _residual_inliers(src, tgt, tr, thr, mask):  # pragma: no cover - compiled
+    """mask[n] = |R src[n] + t - tgt[n]| < thr for the 4x4 ``tr``; returns how many."""
+    c = 0
+    for n in range(src.shape[0]):
+        dx = tr[0, 0] * src[n, 0] + tr[0, 1] * src[n, 1] + tr[0, 2] * src[n, 2] + tr[0, 3] - tgt[n, 0]
+        dy = tr[1, 0] * src[n, 0] + tr[1, 1] * src[n, 1] + tr[1, 2] * src[n, 2] + tr[1, 3] - tgt[n, 1]
+        dz = tr[2, 0] * src[n, 0] + tr[2, 1] * src[n, 1] + tr[2, 2] * src[n, 2] + tr[2, 3] - tgt[n, 2]
+        ok = math.sqrt(dx * dx + dy * dy + dz * dz) < thr
+        mask[n] = ok
+        c += ok
+    return c
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _popcount(x):  # pragma: no cover - compiled
+    """Set bits of a uint64 (SWAR; numba has no popcount intrinsic)."""
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@numba.njit(cache=True, nogil=True)
+def _compat_bits(compat):  # pragma: no cover - compiled
+    """Rows of the 0/1 ``compat`` (M, M) as bitsets (M, ceil(M / 64)) uint64."""
+    m = compat.shape[0]
+    words = (m + 63) // 64
+    bits = np.zeros((m, words), np.uint64)
+    for a in range(m):
+        for b in range(m):
+            if compat[a, b] > 0:
+                bits[a, b >> 6] |= np.uint64(1) << np.uint64(b & 63)
+    return bits
+
+
+@numba.njit(cache=True, nogil=True)
+def sc2_scores(compat):  # pragma: no cover - compiled
+    """SC^2 scores: ``(compat * (compat @ compat)).sum(1)`` of a symmetric 0/1 matrix with a
+    zero diagonal, and its rows' bitsets. The common compatible neighbours of each compatible
+    pair are the popcount of the AND of two bitset rows, so the M^3 product (~0.4 ms at 230
+    matches, most of it for the zero entries) becomes ~M^2 * density * M / 64 word operations.
+    Integers, exact in float32 as the product's are (below 2^24)."""
+    m = compat.shape[0]
+    bits = _compat_bits(compat)
+    words = bits.shape[1]
+    score = np.zeros(m, np.float32)
+    for a in range(m):
+        for b in range(a + 1, m):
+            if compat[a, b] > 0:
+                c = np.uint64(0)
+                for w in range(words):
+                    c += _popcount(bits[a, w] & bits[b, w])
+                score[a] += np.float32(c)
+                score[b] += np.float32(c)
+    return score, bits
+
+
+@numba.njit(cache=True, nogil=True)
+def _sc2_row(compat, bits, r, out):  # pragma: no cover - compiled
+    """Row ``r`` of ``compat * (compat @ compat)`` into ``out`` (M,) float32."""
+    m = compat.shape[0]
+    words = bits.shape[1]
+    for b in range(m):
+        if compat[r, b] > 0:
+            c = np.uint64(0)
+            for w in range(words):
+                c += _popcount(bits[r, w] & bits[b, w])
+            out[b] = np.float32(c)
+        else:
+            out[b] = np.float32(0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _top_stable(row, k, out):  # pragma: no cover - compiled
+    """The first ``k`` indices of ``np.argsort(-row, kind="stable")`` for a row of small
+    non-negative integers (as float32) into ``out`` (k,): by a count of the values, the
+    threshold value, then the larger ones (sorted) and ties at it in index order."""
+    m = row.shape[0]
+    vmax = 0
+    for j in range(m):
+        vmax = max(vmax, int(row[j]))
+    counts = np.zeros(vmax + 2, np.int64)
+    for j in range(m):
+        counts[int(row[j])] += 1
+    above = 0  # values strictly above the threshold
+    thr = vmax
+    while thr > 0 and above + counts[thr] < k:
+        above += counts[thr]
+        thr -= 1
+    # the values above thr: fewer than k; order by (-value, index), a stable insertion sort
+    n = 0
+    for j in range(m):
+        v = row[j]
+        if int(v) > thr:
+            i = n
+            while i > 0 and row[out[i - 1]] < v:
+                out[i] = out[i - 1]
+                i -= 1
+            out[i] = j
+            n += 1
+    for j in range(m):
+        if n >= k:
+            break
+        if int(row[j]) == thr:
+            out[n] = j
+            n += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def consensus_estimate(s, t, threshold, n_seeds, consensus, tri):  # pragma: no cover - compiled
+    """Steps 2-4 of :func:`global_align.estimate` in one call without the GIL: the length
+    compatibility, SC^2 ranking, the seeds' consensus sets and the compatible triples of
+    ``tri`` (T, 3) as hypotheses, the best by inlier count, refitted twice.
+
+    ``s``, ``t``: (M, 3) float64 matched keypoints, M >= 3. The same steps, orders and ties as
+    :func:`global_align._consensus_numpy` (tested equal): stable orders, first maxima, SC^2 as
+    exact integers (:func:`sc2_scores` by bitsets, the seeds' rows by :func:`_top_stable`
+    instead of full sorts). Returns (transform (4, 4), inliers).
+    """
+    m = s.shape[0]
+    compat = length_compatibility(s, t, threshold)
+    score, bits = sc2_scores(compat)  # SC^2 without the M^3 product
+    k = min(consensus, m)
+    n_s = min(n_seeds, m)
+    seeds = np.argsort(-score, kind="mergesort")[:n_s]
+    sets = np.empty((n_s, k), np.int64)
+    wts = np.empty((n_s, k), np.float32)
+    wmax = np.float32(1.0)
+    row = np.empty(m, np.float32)
+    nb = np.empty(k - 1, np.int64)
+    for r in range(n_s):
+        _sc2_row(compat, bits, seeds[r], row)
+        _top_stable(row, k - 1, nb)
+        sets[r, 0] = seeds[r]
+        for c in range(k - 1):
+            sets[r, c + 1] = nb[c]
+            wts[r, c + 1] = row[nb[c]]
+            wmax = max(wmax, row[nb[c]])
+    for r in range(n_s):
+        wts[r, 0] = wmax
+        for c in range(k):
+            wts[r, c] = max(wts[r, c], np.float32(1e-6))
+    n_t = 0
+    keep = np.zeros(tri.shape[0], np.bool_)
+    for r in range(tri.shape[0]):
+        a, b, c = tri[r, 0], tri[r, 1], tri[r, 2]
+        if compat[a, b] > 0 and compat[b, c] > 0 and compat[a, c] > 0:
+            keep[r] = True
+            n_t += 1
+    hyps = np.empty((n_s + n_t, 4, 4))
+    w64 = np.empty(k)
+    for r in range(n_s):
+        for c in range(k):
+            w64[c] = wts[r, c]
+        _kabsch_indexed(s, t, sets[r], w64, hyps[r])
+    ones = np.ones(3)
+    h = n_s
+    for r in range(tri.shape[0]):
+        if keep[r]:
+            _kabsch_indexed(s, t, tri[r], ones, hyps[h])
+            h += 1
+    counts = count_inliers(hyps, s, t, threshold)
+    best = hyps[np.argmax(counts)].copy()
+    mask = np.zeros(m, np.bool_)
+    for thr in (threshold, threshold * 2.0 / 3.0):
+        if _residual_inliers(s, t, best, thr, mask) >= 3:
+            idx = np.nonzero(mask)[0]
+            _kabsch_indexed(s, t, idx, np.ones(idx.shape[0]), best)
+    return best, _residual_inliers(s, t, best, threshold, mask)
+
+
+@numba.njit(cache=True, nogil=True)
+def _rehash(keys, n_slots, cap):  # pragma: no cover - compiled
+    """A fresh open-addressing table of ``cap`` buckets holding slots 0..n_slots-1."""
+    table = np.full(cap, -1, np.int64)
+    mask_cap = cap - 1
+    for s in range(n_slots):
+        h = (keys[s] * -7046029254386353131) & mask_cap  # Fibonacci hashing (wraps in int64)
+        while table[h] >= 0:
+            h = (h + 1) & mask_cap
+        table[h] = s
+    return table
+
+
+@numba.njit(cache=True, nogil=True)
+def crop_voxel_means(points, min_r2, max_r2, inv_leaf):  # pragma: no cover - compiled
+    """:func:`crop_range` then :func:`voxel_keys` / :func:`voxel_means` in one pass, without
+    the sort of every point: the same (M, 3) voxel means in the same (key) order, bit for bit.
+
+    Each kept point's key goes into an open-addressing hash table (linear probing, grown to
+    keep it at most half full) that hands out voxel slots in first-seen order, and the point is
+    summed into its slot right away, so a voxel's points are summed in input order as after the
+    stable argsort. A scan's consecutive points mostly share a voxel, so the last key is
+    checked first. Only the occupied voxels' keys are sorted at the end (a few thousand).
+    Returns (means (M, 3), number of points within the range).
+    """
+    n = points.shape[0]
+    cap = 4096
+    table = np.full(cap, -1, np.int64)  # slot of each bucket
+    room = cap // 2
+    keys = np.empty(room, np.int64)  # key of each slot
+    sums = np.zeros((room, 3))
+    counts = np.zeros(room, np.int64)
+    n_slots = 0
+    bits = (1 << 21) - 1
+    off = 1 << 20
+    last_key = -1
+    last_slot = -1
+    kept = 0
+    for p in range(n):
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        r2 = x * x + y * y + z * z
+        if not (r2 >= min_r2 and r2 <= max_r2):
+            continue
+        kept += 1
+        fx = math.floor(x * inv_leaf)
+        fy = math.floor(y * inv_leaf)
+        fz = math.floor(z * inv_leaf)
+        if (abs(fx) > 2.0 * off) or (abs(fy) > 2.0 * off) or (abs(fz) > 2.0 * off):
+            continue  # outside small_gicp's 21-bit voxel range: dropped, as voxel_means does
+        cx = int(fx) + off
+        cy = int(fy) + off
+        cz = int(fz) + off
+        if cx < 0 or cy < 0 or cz < 0 or cx > bits or cy > bits or cz > bits:
+            continue
+        key = cx | (cy << 21) | (cz << 42)
+        if key == last_key:
+            s = last_slot
+        else:
+            mask_cap = cap - 1
+            h = (key * -7046029254386353131) & mask_cap
+            while True:
+                s = table[h]
+                if s < 0:
+                    if n_slots == room:  # half full: double everything, then probe again
+                        cap *= 2
+                        room = cap // 2
+                        keys2 = np.empty(room, np.int64)
+                        keys2[:n_slots] = keys[:n_slots]
+                        keys = keys2
+                        sums2 = np.zeros((room, 3))
+                        sums2[:n_slots] = sums[:n_slots]
+                        sums = sums2
+                        counts2 = np.zeros(room, np.int64)
+                        counts2[:n_slots] = counts[:n_slots]
+                        counts = counts2
+                        table = _rehash(keys, n_slots, cap)
+                        mask_cap = cap - 1
+                        h = (key * -7046029254386353131) & mask_cap
+                        continue
+                    s = n_slots
+                    table[h] = s
+                    keys[s] = key
+                    n_slots += 1
+                    break
+                if keys[s] == key:
+                    break
+                h = (h + 1) & mask_cap
+            last_key = key
+            last_slot = s
+        sums[s, 0] += x
+        sums[s, 1] += y
+        sums[s, 2] += z
+        counts[s] += 1
+    order = np.argsort(keys[:n_slots])
+    out = np.empty((n_slots, 3))
+    for r in range(n_slots):
+        s = order[r]
+        c = counts[s]
+        out[r, 0] = sums[s, 0] / c
+        out[r, 1] = sums[s, 1] / c
+        out[r, 2] = sums[s, 2] / c
+    return out, kept
+
+
+@numba.njit(cache=True, nogil=True)
+def plane_ransac(sample, triples, threshold):  # pragma: no cover - compiled
+    """The plane (n0, n1, n2, d), unit normal, holding most of ``sample`` (S, 3) within
+    ``threshold`` among the planes through ``triples`` (T, 3) of it (first best on ties), then
+    refitted twice by least squares (PCA) on its inliers; zeros where no triple spans a plane.
+    Returns (plane (4,), inliers)."""
+    n_s = sample.shape[0]
+    best = np.zeros(4)
+    best_count = -1
+    for r in range(triples.shape[0]):
+        a, b, c = triples[r, 0], triples[r, 1], triples[r, 2]
+        ux = sample[b, 0] - sample[a, 0]
+        uy = sample[b, 1] - sample[a, 1]
+        uz = sample[b, 2] - sample[a, 2]
+        vx = sample[c, 0] - sample[a, 0]
+        vy = sample[c, 1] - sample[a, 1]
+        vz = sample[c, 2] - sample[a, 2]
+        nx = uy * vz - uz * vy
+        ny = uz * vx - ux * vz
+        nz = ux * vy - uy * vx
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn < 1e-9:
+            continue
+        nx /= nn
+        ny /= nn
+        nz /= nn
+        d = -(nx * sample[a, 0] + ny * sample[a, 1] + nz * sample[a, 2])
+        cnt = 0
+        for p in range(n_s):
+            if abs(nx * sample[p, 0] + ny * sample[p, 1] + nz * sample[p, 2] + d) < threshold:
+                cnt += 1
+        if cnt > best_count:
+            best_count = cnt
+            best[0], best[1], best[2], best[3] = nx, ny, nz, d
+    if best_count < 3:
+        return np.zeros(4), 0
+    mean = np.zeros(3)
+    m2 = np.zeros(6)
+    for _refit in range(2):
+        cnt = 0
+        s0 = s1 = s2 = 0.0
+        for p in range(n_s):
+            if abs(best[0] * sample[p, 0] + best[1] * sample[p, 1] + best[2] * sample[p, 2]
+                   + best[3]) < threshold:
+                s0 += sample[p, 0]
+                s1 += sample[p, 1]
+                s2 += sample[p, 2]
+                cnt += 1
+        if cnt < 3:
+            break
+        mean[0], mean[1], mean[2] = s0 / cnt, s1 / cnt, s2 / cnt
+        m2[:] = 0.0
+        for p in range(n_s):
+            if abs(best[0] * sample[p, 0] + best[1] * sample[p, 1] + best[2] * sample[p, 2]
+                   + best[3]) < threshold:
+                dx = sample[p, 0] - mean[0]
+                dy = sample[p, 1] - mean[1]
+                dz = sample[p, 2] - mean[2]
+                m2[0] += dx * dx
+                m2[1] += dx * dy
+                m2[2] += dx * dz
+                m2[3] += dy * dy
+                m2[4] += dy * dz
+                m2[5] += dz * dz
+        for k in range(6):
+            m2[k] /= cnt
+        _, vec = moments_eigh(np.zeros((1, 3)), m2.reshape(1, 6))
+        nx, ny, nz = vec[0, 0], vec[0, 1], vec[0, 2]
+        if nx * best[0] + ny * best[1] + nz * best[2] < 0:
+            nx, ny, nz = -nx, -ny, -nz
+        best[0], best[1], best[2] = nx, ny, nz
+        best[3] = -(nx * mean[0] + ny * mean[1] + nz * mean[2])
+    count = 0
+    for p in range(n_s):
+        if abs(best[0] * sample[p, 0] + best[1] * sample[p, 1] + best[2] * sample[p, 2]
+               + best[3]) < threshold:
+            count += 1
+    return best, count

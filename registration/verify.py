@@ -9,7 +9,8 @@ place-recognition answer with the query's features and search structures built o
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from registration.errors import RegistrationInputError
 from registration.features import RegCloud, prepare_for_registration
-from registration.fine_align import fine_align
+from registration.fine_align import GICP_NEIGHBOURS, fine_align, gicp_structures, prepare_target
 from registration.global_align import GlobalResult, estimate
 from registration.nearest import nearest_within, prepare_nearest
 
@@ -57,6 +58,18 @@ class RegistrationConfig:
             an early exit trades the re-ranking among the rest (and noticing an ambiguous
             second place) for time, a choice for the caller.
         seed: RANSAC seed; the same seed gives the same result.
+        level_min_tilt: degrees; a cloud whose ground plane is tilted more than this from its
+            xy plane is voxelised on a grid levelled to that plane (the results are turned
+            back into the cloud's frame; see
+            :func:`~registration.features.prepare_for_registration`). The default 0 levels
+            every cloud with a ground plane (issue 12): on 60 KITTI pairs 3-9 frames apart
+            (``bench/registration.py --wide``) the mean inliers rose from 24.5 to 30.5 under
+            SO(3) and from 31.1 to 34.0 unrotated (scans a few metres apart differ by a degree
+            or two of ground tilt too), the GICP poses stayed 60/60 with the median
+            translation error 0.047 -> 0.042 m (SO(3)) and 0.051 -> 0.047 m (unrotated).
+            None is the axis-aligned grid of before; maps stored with it stay readable and
+            verify levelled queries as before (22.1 against 22.3 mean inliers on the bench's
+            18 pairs), but rebuilt maps gain the most.
     """
 
     voxel: float = 1.0
@@ -76,6 +89,7 @@ class RegistrationConfig:
     fine_candidates: int | None = 1
     early_exit_inliers: int | None = None
     seed: int = 0
+    level_min_tilt: float | None = 0.0
 
     def __post_init__(self) -> None:
         if not self.voxel > 0:
@@ -89,6 +103,10 @@ class RegistrationConfig:
         if self.fine_candidates is not None and self.fine_candidates < 0:
             raise RegistrationInputError(
                 f"fine_candidates must be None or at least 0, got {self.fine_candidates}"
+            )
+        if self.level_min_tilt is not None and not 0.0 <= self.level_min_tilt <= 180.0:
+            raise RegistrationInputError(
+                f"level_min_tilt must be None or 0-180 degrees, got {self.level_min_tilt}"
             )
         if self.early_exit_inliers is not None and self.early_exit_inliers < 1:
             raise RegistrationInputError(
@@ -125,8 +143,10 @@ class RegistrationResult:
     skipped: bool = False
 
 
-def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None) -> RegCloud:
-    """:func:`prepare_for_registration` with the settings of ``config``."""
+def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None, *,
+            on_points: Callable[[np.ndarray], None] | None = None) -> RegCloud:
+    """:func:`prepare_for_registration` with the settings of ``config`` (``on_points``: see
+    there)."""
     cfg = config or RegistrationConfig()
     return prepare_for_registration(
         xyz,
@@ -134,10 +154,13 @@ def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None) -> RegClo
         max_range=cfg.max_range,
         feature_radius=cfg.feature_radius,
         max_keypoints=cfg.max_keypoints,
+        level_min_tilt=cfg.level_min_tilt,
+        on_points=on_points,
     )
 
 
-def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str) -> RegCloud:
+def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str,
+              on_points: Callable[[np.ndarray], None] | None = None) -> RegCloud:
     if isinstance(x, RegCloud):
         if len(x.keypoints) < 3 or len(x) < 3:
             raise RegistrationInputError(
@@ -145,7 +168,7 @@ def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str) -> R
             )
         return x
     try:
-        return prepare(x, cfg)
+        return prepare(x, cfg, on_points=on_points)
     except RegistrationInputError as e:
         raise RegistrationInputError(f"{what}: {e}") from None
 
@@ -198,6 +221,7 @@ def _global(src: RegCloud, tgt: RegCloud, cfg: RegistrationConfig) -> tuple[Glob
         consensus=cfg.consensus,
         ransac_samples=cfg.ransac_samples,
         seed=cfg.seed,
+        tgt_norms=tgt.feature_norms,
     )
     return glob, (time.perf_counter() - t0) * 1e3
 
@@ -275,25 +299,38 @@ def verify_candidates(
         query: raw (N, 3) points or a prepared cloud.
         candidates: prepared clouds (e.g. :meth:`RegCloud.from_compact` of stored entries).
         config: settings; default :class:`RegistrationConfig`.
-        workers: threads registering candidates side by side. The compiled loops and BLAS
-            release the GIL, but small_gicp holds it (measured: a Python thread runs at a tenth
-            of its speed beside its covariance estimation) and the global step's numpy glue is
-            many small calls, so a second thread gains little (bench/registration.py); limit
-            numpy's BLAS to one thread per worker (:func:`limit_blas_threads`).
+        workers: threads registering candidates side by side. A candidate's global step is
+            one BLAS product and three compiled calls without the GIL (~90% of its time), so
+            candidates overlap; small_gicp holds the GIL (measured: a Python thread runs at a
+            tenth of its speed beside its covariance estimation), so with a second worker the
+            query's small_gicp structures are built while the query's FPFH runs (compiled, no
+            GIL) instead of after the global steps; the results are bit for bit those of one
+            worker (tested). Limit numpy's BLAS to one thread per worker
+            (:func:`limit_blas_threads`).
 
     Returns:
         One :class:`RegistrationResult` per candidate, in the candidates' order; the query's
         feature time is included in the first result's ``time_ms``.
     """
     cfg = config or RegistrationConfig()
-    t0 = time.perf_counter()
-    q = _as_cloud(query, cfg, "query")
-    prep_ms = (time.perf_counter() - t0) * 1e3
-    if not candidates:
-        return []
-    # the query's shared structures, built before threads read them
-    prepare_nearest(q, cfg.fitness_distance if cfg.fitness_distance is not None else cfg.voxel)
-    with _pool(workers, len(candidates)) as run:
+    raw_query = not isinstance(query, RegCloud)
+    with _pool(workers, max(len(candidates), 2 if raw_query else 1)) as (run, submit):
+        t0 = time.perf_counter()
+        # With a second worker, the query's small_gicp structures (which hold the GIL, ~4 ms)
+        # are built while the query's FPFH (compiled, no GIL) runs: the same structures the
+        # fine step would build on the same points, only earlier.
+        gicp_future: list[Future] = []
+        on_points = None
+        if submit is not None and raw_query and candidates and cfg.fine_method != "none":
+            def on_points(points: np.ndarray) -> None:
+                gicp_future.append(submit(gicp_structures, points, GICP_NEIGHBOURS))
+        q = _as_cloud(query, cfg, "query", on_points)
+        prep_ms = (time.perf_counter() - t0) * 1e3
+        if not candidates:
+            return []
+        # the query's shared structures, built before threads read them
+        prepare_nearest(q, cfg.fitness_distance if cfg.fitness_distance is not None else cfg.voxel)
+        q.keypoint_xyz, q.feature_norms  # noqa: B018 - cached on first use
         if cfg.early_exit_inliers is None:
             stages = run(lambda c: _global(c, q, cfg), candidates)
         else:
@@ -305,9 +342,9 @@ def verify_candidates(
         done = len(stages)
         order = sorted(range(done), key=lambda i: -stages[i][0].inliers)
         fine = set(order if cfg.fine_candidates is None else order[: cfg.fine_candidates])
+        if gicp_future:
+            q._cache.setdefault(f"gicp:{GICP_NEIGHBOURS}", gicp_future[0].result())
         if cfg.fine_method != "none" and fine:
-            from registration.fine_align import prepare_target
-
             prepare_target(q, cfg.fine_method)
         results = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=i in fine),
                       list(range(done)))
@@ -340,12 +377,13 @@ def verify_candidates(
 
 @contextmanager
 def _pool(workers: int, n: int):
-    """``run(fn, items) -> list`` in order: in this thread, or on ``workers`` threads."""
+    """``(run, submit)``: ``run(fn, items) -> list`` in order, in this thread or on ``workers``
+    threads; ``submit`` is the pool's (None without one)."""
     if workers <= 1 or n <= 1:
-        yield lambda fn, items: [fn(x) for x in items]
+        yield (lambda fn, items: [fn(x) for x in items]), None
         return
     with ThreadPoolExecutor(max_workers=min(workers, n), thread_name_prefix="rpr-register") as pool:
-        yield lambda fn, items: list(pool.map(fn, items))
+        yield (lambda fn, items: list(pool.map(fn, items))), pool.submit
 
 
 def limit_blas_threads(threads: int = 1) -> None:

@@ -139,7 +139,8 @@ def test_only_fine_candidates_are_refined_and_early_exit_skips_the_rest(clouds):
     assert [r.inliers for r in none] == [r.inliers for r in top1]
 
 
-@pytest.mark.parametrize("bad", [{"fine_candidates": -1}, {"early_exit_inliers": 0}])
+@pytest.mark.parametrize("bad", [{"fine_candidates": -1}, {"early_exit_inliers": 0},
+                                 {"level_min_tilt": -1.0}, {"level_min_tilt": float("nan")}])
 def test_bad_cascade_settings_are_refused(bad):
     with pytest.raises(RegistrationInputError, match=next(iter(bad))):
         RegistrationConfig(**bad)
@@ -196,3 +197,123 @@ def test_jacobi_eigen_equals_lapack_and_is_exact_on_ties():
     assert apart.sum() > 1000
     dots = np.abs(np.einsum("ni,ni->n", vec, want_vecs[:, :, 0]))
     np.testing.assert_allclose(dots[apart], 1.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("shape", [(1, 5), (7, 3), (5, 1), (4, 4), (13, 29)])
+def test_distance_kernel_equals_numpy_on_odd_shapes_and_ties(shape):
+    # Row counts around the kernel's blocks of four, and heavy ties (small integer features).
+    rng = np.random.default_rng(12)
+    fa = rng.integers(0, 3, (shape[0], 33)).astype(np.float32)
+    fb = rng.integers(0, 3, (shape[1], 33)).astype(np.float32)
+    fb[: shape[1] // 2] = fb[shape[1] // 2: 2 * (shape[1] // 2)]  # duplicated columns
+    want = ((fa * fa).sum(1)[:, None] + (fb * fb).sum(1)[None, :]) - 2.0 * (fa @ fb.T)
+    d = fa @ fb.T
+    ba = kernels.distances_and_column_nn(d, (fa * fa).sum(1), (fb * fb).sum(1))
+    assert np.array_equal(d, want)
+    assert np.array_equal(ba, np.argmin(want, axis=0))
+    for cap in (100, 2):
+        got = mutual_matches(fa, fb, cap)
+        ref = mutual_matches(fa, fb, cap, reference=True)
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+
+
+def test_compiled_consensus_equals_the_numpy_estimate(clouds):
+    # The whole global step, compiled against numpy, on real pairs (a revisit and an unrelated
+    # pair) and with the query turned; also with no RANSAC samples and tiny consensus sets.
+    from model.rotation import random_so3
+    from registration.global_align import estimate
+
+    q, cands = clouds
+    turned = RegCloud(np.asarray(q.points @ random_so3(np.random.default_rng(13)).T, np.float32),
+                      q.normals, q.keypoints, q.features, q.voxel)
+    kw_sets = ({}, {"ransac_samples": 0}, {"n_seeds": 5, "consensus": 3}, {"max_matches": 40})
+    for tgt in (q, turned):
+        for c in cands:
+            for kw in kw_sets:
+                args = (c.keypoint_xyz, tgt.keypoint_xyz, c.features, tgt.features)
+                got = estimate(*args, inlier_threshold=1.5, **kw)
+                want = estimate(*args, inlier_threshold=1.5, reference=True, **kw)
+                assert got.inliers == want.inliers and got.correspondences == want.correspondences
+                np.testing.assert_allclose(got.transform, want.transform, rtol=0, atol=1e-9)
+    c = cands[1]  # 00/9 onto 00/0 verifies; 01/0 does not
+    assert estimate(c.keypoint_xyz, q.keypoint_xyz, c.features, q.features,
+                    inlier_threshold=1.5).inliers > 20
+    c = cands[2]
+    assert estimate(c.keypoint_xyz, q.keypoint_xyz, c.features, q.features,
+                    inlier_threshold=1.5).inliers < 10
+
+
+def test_fused_crop_and_voxel_means_equal_the_two_steps(kitti_mini):
+    xyz = kitti_scan(kitti_mini, "00", 0)
+    rng = np.random.default_rng(14)
+    shuffled = xyz[rng.permutation(len(xyz))]  # no runs of equal voxels: every point probes
+    far = np.concatenate([xyz[:3000], [[20000.0, 0.0, 0.0], [0.0, -20000.0, 5.0]]])
+    for pts, lo, hi, voxel in ((xyz, 1.0, 60.0, 1.0), (shuffled, 1.0, 60.0, 0.3),
+                               (shuffled, 0.0, np.inf, 0.05), (far, 0.0, np.inf, 0.01),
+                               (xyz, 5.0, 6.0, 2.5)):
+        cropped = kernels.crop_range(pts, lo * lo, hi * hi)
+        got, kept = kernels.crop_voxel_means(pts, lo * lo, hi * hi, 1.0 / voxel)
+        assert kept == len(cropped)
+        assert np.array_equal(got, voxel_downsample(cropped, voxel))  # bit for bit, same order
+    got, kept = kernels.crop_voxel_means(xyz, 1e8, 1e9, 1.0)  # nothing in range
+    assert got.shape == (0, 3) and kept == 0
+
+
+def _street(seed: int) -> np.ndarray:
+    """A synthetic street: an exact ground plane 1.7 m below the sensor, a wall and poles (from
+    0.3 m above it, so the plane fit holds the ground alone)."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-40, 40, (40000, 2)), np.full(40000, -1.7)]
+    wall = np.c_[rng.uniform(-40, 40, 15000), np.full(15000, 9.37), rng.uniform(-1.4, 6, 15000)]
+    poles = np.concatenate([np.c_[rng.normal(x, 0.1, (400, 2)) + [0, y], rng.uniform(-1.4, 4, 400)]
+                            for x, y in rng.uniform(-30, 30, (25, 2))])
+    return np.concatenate([ground, wall, poles])
+
+
+def test_levelled_grid_cuts_a_tilted_copy_as_the_upright_scan():
+    from registration.features import ground_normal, levelling_rotation
+
+    xyz = _street(15)
+    tilt = rigid(Rotation_x(35.0))[:3, :3]  # about x: levelling undoes exactly this turn
+    turned = xyz @ tilt.T
+    n = ground_normal(turned, 1.0, 3600.0)
+    np.testing.assert_allclose(n, tilt @ [0.0, 0.0, 1.0], atol=1e-9)  # towards the sensor
+    np.testing.assert_allclose(levelling_rotation(n) @ tilt, np.eye(3), atol=1e-9)
+    up = prepare(xyz)
+    tilted = prepare(turned)
+    assert len(tilted) == len(up)  # the same voxels ...
+    np.testing.assert_allclose(tilted.points, up.points @ tilt.T.astype(np.float32), atol=1e-4)
+    np.testing.assert_array_equal(tilted.keypoints, up.keypoints)
+    np.testing.assert_allclose(tilted.features, up.features, atol=1e-3)
+    # ... which the axis-aligned grid does not give (the behaviour before, still selectable)
+    old = prepare(turned, RegistrationConfig(level_min_tilt=None))
+    assert len(old) != len(up)
+    # a level cloud keeps its axis-aligned grid exactly when levelling is off or above its tilt
+    same = prepare(xyz, RegistrationConfig(level_min_tilt=None))
+    np.testing.assert_array_equal(same.points, prepare(xyz, RegistrationConfig(level_min_tilt=5.0)).points)
+    # no plane holds a fifth of a blob: no levelling, the axis-aligned grid
+    blob = np.random.default_rng(16).normal(0, 10, (20000, 3))
+    assert ground_normal(blob, 1.0, 3600.0) is None
+    np.testing.assert_array_equal(prepare(blob).points,
+                                  prepare(blob, RegistrationConfig(level_min_tilt=None)).points)
+
+
+def Rotation_x(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+
+
+def test_two_workers_give_the_one_worker_answer(kitti_mini):
+    # The second worker builds the query's small_gicp structures during its FPFH: the same
+    # structures on the same points, so every result is bit for bit the single-thread one.
+    raw = kitti_scan(kitti_mini, "00", 0) @ Rotation_x(25.0).T
+    cands = [RegCloud.from_compact(prepare(kitti_scan(kitti_mini, s, f)).to_compact())
+             for s, f in (("00", 4), ("01", 0))]
+    one = verify_candidates(raw, cands, RegistrationConfig(), workers=1)
+    for c in cands:
+        c._cache.clear()
+    two = verify_candidates(raw, cands, RegistrationConfig(), workers=2)
+    assert one[0].refined and two[0].refined and one[0].inliers > 20
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a.transform, b.transform)
+        assert (a.inliers, a.fitness, a.rmse, a.refined) == (b.inliers, b.fitness, b.rmse, b.refined)
