@@ -3,15 +3,21 @@
 ``python -m service.demo`` (or ``make demo``):
 
 1. simulates the small town (``sim.synth``) into ``./demo/map`` with a raw HDL-64E scan every
-   2 m along every run (kept for re-runs),
+   2 m along every run (kept for re-runs): run00 and run01 on their own routes, and run02
+   retracing run00's route the other way round on the inner lane (``retrace=0``), 3.6 m
+   across the street from run00 wherever run00 kept to its inner lane,
 2. builds an index of the raw scans of every run but the last (``./demo/index``): each entry
    a single scan in its own sensor frame with its 6-DoF pose, as a vehicle records them,
 3. starts ``rpr-serve`` on a free loopback port in a subprocess,
-4. posts 20 raw scans spread along the last run, driven on its own route and so partly the
-   other way round, exactly as the sensor gives them (KITTI ``.bin``),
-5. prints, per scan, the true and answered positions, the rank of the first entry within 5 m,
-   the heading difference to the nearest mapped scan, the verified status and the error of the
-   verified 6-DoF pose; then R@1 within 5 m and the pose errors,
+4. posts 20 raw scans of the last run, exactly as the sensor gives them (KITTI ``.bin``): those
+   that pass within 5 m of a mapped scan, evenly spread along the route (see
+   :func:`raw_scan_queries`); most see the place only from the other direction (run00 drove it
+   the other way), some also the same way (where run01 drove that street in run02's direction),
+5. prints, per scan, the true and answered positions, the rank of the first entry within 5 m
+   after verification and in the descriptor search alone, the heading difference to the nearest
+   mapped scan and whether the map has the place only the other way round ("opposite"), the
+   verified status and the error of the verified 6-DoF pose; then R@1 within 5 m overall, for the
+   opposite and the same-direction scans, and the pose errors,
 6. stops the server.
 """
 
@@ -33,6 +39,9 @@ import numpy as np
 TRUE_MATCH_M = 5.0  # a scan-to-scan answer is right within 5 m (issue 11's revisit protocol)
 SCAN_SPACING_M = 2.0  # metres between the simulated raw scans of every run
 QUERY_COUNT = 20
+DEMO_RUNS = 3
+RETRACE_RUN = 0  # the last run drives run00's route the other way: opposite-direction queries all along
+OPPOSITE_DEG, SAME_DEG = 135.0, 45.0  # heading differences that count as the other way / the same way
 
 
 def _free_port() -> int:
@@ -53,13 +62,17 @@ def prepare_demo(work: Path, seed: int = 0, rebuild: bool = False) -> tuple[Path
     from sim.synth import synthesize
 
     dataset = work / "map"
-    marker = dataset / ".demo-scans"  # a town simulated by an older demo has no dense scans
-    if rebuild or not (dataset / DATASET_JSON).is_file() or not marker.is_file():
-        print(f"simulating the small town into {dataset}, a raw scan every {SCAN_SPACING_M:.0f} m "
-              "(a few minutes) ...", flush=True)
-        summary = synthesize(dataset, size="small", seed=seed, overwrite=True, scan_spacing=SCAN_SPACING_M,
-                             progress=True)
-        marker.write_text(f"scan_spacing={SCAN_SPACING_M}\n")
+    # what this demo simulates: a town made by an older demo (no dense scans, or no retrace) is redone
+    made = f"seed={seed} scan_spacing={SCAN_SPACING_M} runs={DEMO_RUNS} retrace={RETRACE_RUN}\n"
+    marker = dataset / ".demo-scans"
+    simulate = (rebuild or not (dataset / DATASET_JSON).is_file() or not marker.is_file()
+                or marker.read_text() != made)
+    if simulate:
+        print(f"simulating the small town into {dataset}, a raw scan every {SCAN_SPACING_M:.0f} m, the last "
+              f"run retracing run{RETRACE_RUN:02d} the other way (a few minutes) ...", flush=True)
+        summary = synthesize(dataset, size="small", runs=DEMO_RUNS, seed=seed, overwrite=True,
+                             scan_spacing=SCAN_SPACING_M, progress=True, retrace=RETRACE_RUN)
+        marker.write_text(made)
         print(f"  {summary['raw_scans']} raw scans in {summary['runs']} runs, {summary['seconds']} s", flush=True)
     runs = sorted({p.parent.name for p in dataset.glob("*/scan_poses.csv")})
     if len(runs) < 2:
@@ -68,7 +81,8 @@ def prepare_demo(work: Path, seed: int = 0, rebuild: bool = False) -> tuple[Path
     index_dir = work / "index"
     encoder = Encoder.from_pretrained(weights=None)
     map_dir = work / "map_scans"  # a plain scan folder (poses.csv) over the mapped runs' scans
-    if not rebuild and _index_fits(index_dir, encoder, map_runs, map_dir):
+    # a town simulated just now may differ from the one indexed (another seed): index it again
+    if not rebuild and not simulate and _index_fits(index_dir, encoder, map_runs, map_dir):
         print(f"reusing the index in {index_dir} (runs {', '.join(map_runs)}, weights {encoder.source})")
         return dataset, index_dir, query_run
     if map_dir.exists():
@@ -125,7 +139,8 @@ def start_server(index_dir: Path, port: int, log_path: Path,
                             stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parents[1])
 
 
-def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> dict:
+def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 300.0) -> dict:
+    """Poll /ready until 200; the server warms its encoder first (minutes on a loaded 2-core machine)."""
     import httpx
 
     deadline = time.monotonic() + timeout
@@ -176,8 +191,9 @@ def raw_scan_queries(dataset: Path, run: str, limit: int, mapped: np.ndarray | N
     """The run's raw single scans (KITTI format, sensor frame, need preprocessing), spread along it.
 
     With ``mapped`` ((M, 2) east, north of the map's entries), the scans that pass within
-    ``TRUE_MATCH_M`` of a mapped one come first (spread along the route; recall at 5 m is defined
-    for them only, as in the revisit protocol), and the rest fill up to ``limit``.
+    ``TRUE_MATCH_M`` of a mapped one come first (spread evenly along the route by :func:`spread`,
+    whatever their heading or how hard they are; recall at 5 m is defined for them only, as in
+    the revisit protocol), and the rest fill up to ``limit``.
     """
     from datasets.layout import read_scan_poses
 
@@ -199,8 +215,27 @@ def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(d[:3, 3])), angle
 
 
+def direction(query_yaw: float, yaws: list[float | None]) -> str:
+    """How the map saw a place, from the headings of its entries within ``TRUE_MATCH_M``:
+    "same" (one within ``SAME_DEG`` of the query's), "opposite" (all beyond ``OPPOSITE_DEG``: the
+    place only the other way round), "cross" (otherwise), "?" (no heading), "-" (no entry)."""
+    known = [_angle_deg(query_yaw, y) for y in yaws if y is not None]
+    if not yaws:
+        return "-"
+    if not known:
+        return "?"
+    if min(known) <= SAME_DEG:
+        return "same"
+    return "opposite" if min(known) > OPPOSITE_DEG else "cross"
+
+
 def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
-    """Post each query; one row per query for the table."""
+    """Post each query (verified, as a client would); one row per query for the table.
+
+    ``rank`` is the first entry within ``TRUE_MATCH_M`` in the answer's order (re-ranked by
+    registration), ``desc_rank`` the same in the descriptor search's order (by descriptor
+    distance over the returned candidates): the two tell a search miss from a registration one.
+    """
     import httpx
 
     from index.store import MapIndex
@@ -224,49 +259,86 @@ def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
             dists = [math.hypot(m["position"]["x"] - q.east, m["position"]["y"] - q.north)
                      for m in body["matches"]]
             rank = next((i + 1 for i, d in enumerate(dists) if d <= TRUE_MATCH_M), None)
-            nearest = stored[int(np.argmin(np.hypot(pos[:, 0] - q.east, pos[:, 1] - q.north)))]
+            by_descriptor = sorted(range(len(dists)), key=lambda i: body["matches"][i]["distance"])
+            desc_rank = next((n + 1 for n, i in enumerate(by_descriptor) if dists[i] <= TRUE_MATCH_M), None)
+            gaps = np.hypot(pos[:, 0] - q.east, pos[:, 1] - q.north)
+            nearest = stored[int(np.argmin(gaps))]
             pose_err = (_pose_error(np.asarray(answer["pose"]["matrix"]), q.pose)
                         if answer.get("pose") else None)
             rows.append({
                 "scan": q.label, "true": (q.east, q.north), "answer": (ans["x"], ans["y"]),
                 "error_m": math.hypot(ans["x"] - q.east, ans["y"] - q.north), "rank": rank,
+                "desc_rank": desc_rank, "candidates": len(dists),
                 "nearest_m": math.hypot(nearest.x - q.east, nearest.y - q.north),
                 "heading_deg": None if nearest.yaw is None else _angle_deg(q.yaw, nearest.yaw),
+                "direction": direction(q.yaw, [stored[int(i)].yaw for i in np.flatnonzero(gaps <= TRUE_MATCH_M)]),
                 "status": answer.get("status", "?"), "pose_error": pose_err,
                 "ms": body["timings_ms"]["total"],
             })
     return rows
 
 
+def _recall(rows: list[dict], key: str = "rank") -> str:
+    hits = sum(1 for r in rows if r[key] == 1)
+    return f"{hits} of {len(rows)}"
+
+
 def print_table(rows: list[dict], title: str) -> None:
+    """The per-scan table, then R@1 within ``TRUE_MATCH_M`` overall and by direction, and the
+    pose errors; where a scan misses rank 1, whether the search or the registration lost it."""
     print(f"\n{title}")
-    print(f"{'scan':>17} {'true E, N (m)':>15} {'answer E, N (m)':>15} {'rank<=5m':>8} {'map m':>6} "
-          f"{'d-head':>6} {'status':>9} {'pose err':>13} {'ms':>5}")
+    print(f"{'scan':>17} {'true E, N (m)':>15} {'answer E, N (m)':>15} {'rank<=5m':>8} {'desc':>4} {'map m':>6} "
+          f"{'d-head':>6} {'map saw it':>10} {'status':>9} {'pose err':>13} {'ms':>5}")
     for r in rows:
         if "error" in r:
             print(f"{r['scan']:>17} refused: {r['error']}")
             continue
         rank = "-" if r["rank"] is None else str(r["rank"])
+        desc = "-" if r["desc_rank"] is None else str(r["desc_rank"])
         head = "?" if r["heading_deg"] is None else f"{r['heading_deg']:.0f}"
         err = "-" if r["pose_error"] is None else f"{r['pose_error'][0]:.2f}m {r['pose_error'][1]:.1f}d"
         print(f"{r['scan']:>17} {r['true'][0]:>7.1f},{r['true'][1]:>6.1f}  {r['answer'][0]:>7.1f},"
-              f"{r['answer'][1]:>6.1f}  {rank:>8} {r['nearest_m']:>6.1f} {head:>6} {r['status']:>9} "
-              f"{err:>13} {r['ms']:>5.0f}")
+              f"{r['answer'][1]:>6.1f}  {rank:>8} {desc:>4} {r['nearest_m']:>6.1f} {head:>6} {r['direction']:>10} "
+              f"{r['status']:>9} {err:>13} {r['ms']:>5.0f}")
+    print(f"(rank<=5m: the first answer within {TRUE_MATCH_M:.0f} m after verification re-ranked the candidates; "
+          f"desc: the same by descriptor distance alone; map m, d-head: distance and heading difference to the "
+          f"nearest mapped scan; map saw it: the headings of all mapped scans within {TRUE_MATCH_M:.0f} m, "
+          f"'opposite' = only driven the other way, 'same' = one within {SAME_DEG:.0f} deg)")
     done = [r for r in rows if "error" not in r]
     if not done:
         return
     near = [r for r in done if r["nearest_m"] <= TRUE_MATCH_M]  # places the map has seen
-    opposite = [r for r in near if r["heading_deg"] is not None and r["heading_deg"] > 135]
-    hits = sum(1 for r in near if r["rank"] == 1)
-    print(f"\n{len(done)} raw scans; {len(near)} have a mapped scan within {TRUE_MATCH_M:.0f} m "
-          f"({len(opposite)} of them driven the other way). R@1 ({TRUE_MATCH_M:.0f} m): {hits} of {len(near)}"
-          f" ({sum(1 for r in opposite if r['rank'] == 1)} of {len(opposite)} opposite); within the top 25: "
-          f"{sum(1 for r in near if r['rank'] is not None)}.")
+    opposite = [r for r in near if r["direction"] == "opposite"]
+    same = [r for r in near if r["direction"] == "same"]
+    print(f"\n{len(done)} raw scans; {len(near)} have a mapped scan within {TRUE_MATCH_M:.0f} m: {len(opposite)} "
+          f"of them mapped only the other way round, {len(same)} also the same way, "
+          f"{len(near) - len(opposite) - len(same)} otherwise.")
+    print(f"R@1 ({TRUE_MATCH_M:.0f} m), verified answer: {_recall(near)} overall, {_recall(opposite)} opposite, "
+          f"{_recall(same)} same direction; within the top {max((r['candidates'] for r in near), default=0)}: "
+          f"{sum(1 for r in near if r['rank'] is not None)} of {len(near)}.")
+    print(f"R@1 ({TRUE_MATCH_M:.0f} m), descriptor search alone: {_recall(near, 'desc_rank')} overall, "
+          f"{_recall(opposite, 'desc_rank')} opposite, {_recall(same, 'desc_rank')} same direction.")
+    missed = [r for r in near if r["rank"] != 1]
+    if missed:
+        lost = sum(1 for r in missed if r["desc_rank"] == 1)  # the search had it first, registration moved it
+        found = sum(1 for r in missed if r["desc_rank"] is not None and r["desc_rank"] > 1)
+        # the answer's entry just past the radius (across the street and a few metres along) with the
+        # scan's verified pose right: the place is found, the entry is not the nearest one
+        beside = sum(1 for r in missed if r["error_m"] <= 2 * TRUE_MATCH_M and r["pose_error"] is not None
+                     and r["pose_error"][0] <= 1.0 and r["pose_error"][1] <= 2.0)
+        print(f"of the {len(missed)} not at rank 1: {lost} were first by descriptor (verification re-ranked "
+              f"them away), {found} were lower in the descriptor ranking, "
+              f"{len(missed) - lost - found} not among the candidates at all; {beside} of the {len(missed)} "
+              f"answered with an entry within {2 * TRUE_MATCH_M:.0f} m and a verified pose within 1 m and 2 deg.")
     posed = [r["pose_error"] for r in done if r["pose_error"] is not None]
-    good = sum(1 for e in posed if e[0] <= 1.0 and e[1] <= 2.0)
-    print(f"verified pose within 1 m and 2 deg of the truth: {good} of {len(done)} scans "
-          f"(also those whose nearest mapped scan is farther than {TRUE_MATCH_M:.0f} m: the pose is "
-          f"the scan's own, not the entry's).")
+
+    def good(rs: list[dict]) -> int:
+        return sum(1 for r in rs if r["pose_error"] is not None and r["pose_error"][0] <= 1.0
+                   and r["pose_error"][1] <= 2.0)
+
+    print(f"verified pose within 1 m and 2 deg of the truth: {good(done)} of {len(done)} scans, {good(opposite)} "
+          f"of the {len(opposite)} opposite (the pose is the scan's own, not the entry's: right also where the "
+          f"answer's entry is farther than {TRUE_MATCH_M:.0f} m).")
     statuses = {s: sum(1 for r in done if r["status"] == s) for s in ("matched", "ambiguous", "unknown")}
     print(f"verified: {statuses}; verified pose error median "
           + (f"{np.median([e[0] for e in posed]):.2f} m, {np.median([e[1] for e in posed]):.2f} deg "
@@ -298,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         ready = wait_ready(url, proc)
         weights = ready.get("weights_source") or ready.get("weights_digest", "")[:12]
         print(f"ready: index {ready['index_id']}, weights {weights} "
-              f"({ready['weights_digest'][:12]}); querying run {query_run}, not in the map", flush=True)
+              f"({ready['weights_digest'][:12]}); querying run {query_run}, not in the map: it drives "
+              f"run{RETRACE_RUN:02d}'s route the other way round", flush=True)
         from index.store import MapIndex
 
         with MapIndex.open(index_dir, expected_spec=None) as idx:

@@ -52,6 +52,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--attitude", choices=("level", "terrain"), default=None,
                    help="vehicle attitude: level (yaw only) or terrain (pitch and roll with the ground); "
                         "default terrain, except level for the classic town's default few scans")
+    s.add_argument("--retrace", type=int, default=None, metavar="RUN",
+                   help="make the last run drive run RUN's route (0 = run00) the other way round, keeping to "
+                        "the inner lane, so its scans pass 3.6 m from RUN's (6.4 m where RUN took the outer "
+                        "lane): opposite-direction revisits all along. RUN must be earlier than the last run; "
+                        "the other runs are the same bytes as without it (default: every run its own route)")
     s.add_argument("--plot", default=None, metavar="PNG", help="also write a map of the town and runs")
     s.add_argument("--force", action="store_true", help="replace an existing --out folder")
 
@@ -102,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                 sensors = tuple(n for n in args.sensor.split(",") if n.strip())
             s = synthesize(args.out, size=args.size, runs=args.runs, seed=args.seed, plot=args.plot,
                            overwrite=args.force, progress=True, kind=args.kind, sensors=sensors,
-                           scan_spacing=args.scan_spacing, attitude=args.attitude)
+                           scan_spacing=args.scan_spacing, attitude=args.attitude, retrace=args.retrace)
             print(f"rpr-data synth: wrote {s['dataset']} in {s['seconds']} s")
             rows = [(f"{run}", f"{v['submaps']} submaps, {v['raw_scans']} raw scans, {v['length_m']} m")
                     for run, v in s["per_run"].items()]
@@ -110,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                      ("revisits (<= 25 m, other run)", f"{s['revisits']} ({s['revisit_fraction']:.0%})"),
                      ("relative headings (deg)", s["relative_heading_deg"]),
                      ("test regions", len(s["test_regions"]))]
+            if s.get("retrace"):
+                rows.append(("retrace", f"{s['retrace']['run']} drives {s['retrace']['of']}'s route the other way"))
             if s.get("plot"):
                 rows.append(("plot", s["plot"]))
             _print_table(rows)

@@ -1,9 +1,14 @@
 """Simulated datasets: runs of a LiDAR car through a seeded town, in the benchmark's layout.
 
 Each run drives its own route (see :mod:`sim.trajectory`) through the same town with
-its own parked cars and clutter. A scan is cast every ``scan_spacing`` metres; a submap
-gathers the scans within ``window / 2`` of its centre, expressed in the frame of the car at
-the centre (so its heading is the run's heading there), and goes through
+its own parked cars and clutter; optionally (``retrace``) the last run drives an earlier
+run's route the other way round instead, on the lane nearest the centreline, so that its
+scans pass 3.6 m from the earlier run's wherever that one kept to its inner lane (6.4 m
+where it had changed to the outer one): opposite-direction revisits all along.
+
+A scan is cast every ``scan_spacing`` metres; a submap gathers the scans within ``window / 2``
+of its centre, expressed in the frame of the car at the centre (so its heading is the run's
+heading there), and goes through
 :func:`model.preprocess.prepare` (crop, ground removal, voxel grid, 4096 points, zero mean,
 unit ball). Raw scans are written as KITTI ``.bin`` in ``<run>/velodyne`` with
 ``scan_poses.csv``: by default a few per run (HDL-64E, level), or with ``scan_spacing`` one
@@ -47,7 +52,7 @@ from model.preprocess import PrepareConfig, prepare
 from model.sensors import parse_sensor
 from sim.lidar import Lidar, LidarConfig, to_frame, to_world
 from sim.sensors import PROFILES, SensorProfile, matrix_rpy, rpy_matrix
-from sim.town import Town, TownConfig, kind_config
+from sim.town import LANE_OFFSETS, Town, TownConfig, kind_config
 from sim.trajectory import Trajectory, drive, plan_route, truncate
 
 log = logging.getLogger(__name__)
@@ -75,6 +80,9 @@ class SynthConfig:
     sensors: tuple[str, ...] = ("hdl64e",)  # raw scans: profiles of sim.sensors, "name[:handheld]"
     scan_spacing: float | None = None  # metres between raw scans along a run; None: a few per run
     attitude: str = "level"  # "level" (yaw only) or "terrain" (pitch and roll with the ground)
+    # the last run drives run ``retrace``'s route the other way round, on the inner lane; None: its own route.
+    # Left out of dataset.json when None, so that datasets made without it keep their bytes.
+    retrace: int | None = None
 
 
 ATTITUDES = ("level", "terrain")
@@ -95,10 +103,12 @@ SIZES = {
 
 
 def size_config(size: str, runs: int | None = None, kind: str = "classic", sensors: tuple[str, ...] | None = None,
-                scan_spacing: float | None = None, attitude: str | None = None) -> SynthConfig:
+                scan_spacing: float | None = None, attitude: str | None = None,
+                retrace: int | None = None) -> SynthConfig:
     """The config of a named size, optionally with another number of runs, kind of town,
-    raw-scan sensors and spacing, and attitude (None: ``terrain`` unless the town is classic
-    and the scans are the default few)."""
+    raw-scan sensors and spacing, attitude (None: ``terrain`` unless the town is classic
+    and the scans are the default few), and an earlier run whose route the last run retraces
+    the other way round."""
     if size not in SIZES:
         raise ConfigError(f"unknown dataset size {size!r}; expected one of {', '.join(SIZES)}")
     config = SIZES[size]
@@ -124,6 +134,16 @@ def size_config(size: str, runs: int | None = None, kind: str = "classic", senso
         attitude = "level" if config.town.kind == "classic" and config.scan_spacing is None else "terrain"
     if attitude not in ATTITUDES:
         raise ConfigError(f"attitude must be one of {', '.join(ATTITUDES)}, found {attitude!r}")
+    if retrace is not None:
+        if isinstance(retrace, bool) or not isinstance(retrace, (int, np.integer)):
+            raise ConfigError(f"retrace: expected the number of an earlier run, found {retrace!r}")
+        if config.runs < 2:
+            raise ConfigError(f"retrace: the last run retraces an earlier one, so at least 2 runs are needed, "
+                              f"found {config.runs}")
+        if not 0 <= retrace < config.runs - 1:
+            raise ConfigError(f"retrace: run {retrace} is not an earlier run than the last "
+                              f"({_run_name(config.runs - 1)}); expected 0 to {config.runs - 2}")
+        config = replace(config, retrace=int(retrace))
     return replace(config, attitude=attitude)
 
 
@@ -140,21 +160,67 @@ def _run_name(r: int) -> str:
     return f"run{r:02d}"
 
 
-def _trajectory(town: Town, config: SynthConfig, seed: int, r: int, spacing: float | None = None) -> Trajectory:
-    """Run ``r``'s drive with poses every ``spacing`` m (default: the submap scans' spacing);
-    the same route, lanes and speeds whatever the spacing."""
+def _route_lengths(town: Town, route: list[tuple[int, int]]) -> np.ndarray:
+    """Metres along a route at each of its intersections (0 at the first)."""
+    return np.r_[0.0, np.cumsum([float(np.linalg.norm(town.node_xy(*b) - town.node_xy(*a)))
+                                 for a, b in zip(route[:-1], route[1:], strict=True)])]
+
+
+def _plan(town: Town, config: SynthConfig, seed: int, r: int
+          ) -> tuple[list[tuple[int, int]], float, np.random.Generator]:
+    """Run ``r``'s own route, the metres it drives of it, and its generator (drawn up to the drive)."""
     rng = np.random.default_rng([seed, 200 + r])
     length = config.window + config.submap_spacing * config.min_submaps
     route, first_anchor, through_anchors = plan_route(town, list(config.anchors), length, rng)
     if r % 2:  # every other run drives its route backwards: the same streets, opposite headings
-        total = sum(float(np.linalg.norm(town.node_xy(*b) - town.node_xy(*a)))
-                    for a, b in zip(route[:-1], route[1:], strict=True))
+        total = float(_route_lengths(town, route)[-1])
         route, through_anchors = route[::-1], total - first_anchor
+    # stop once long enough, but not before the last anchor's test region is crossed
+    return route, max(length, through_anchors + config.test_half_width + config.window), rng
+
+
+def _trajectory(town: Town, config: SynthConfig, seed: int, r: int, spacing: float | None = None) -> Trajectory:
+    """Run ``r``'s drive with poses every ``spacing`` m (default: the submap scans' spacing);
+    the same route, lanes and speeds whatever the spacing."""
     spacing = spacing or config.submap_spacing / config.scans_per_spacing
+    if config.retrace is not None and r == config.runs - 1:
+        return _retrace(town, config, seed, r, spacing)
+    route, stop, rng = _plan(town, config, seed, r)
     traj = drive(town, route, spacing, rng, T0_US + r * DAY_US + int(rng.integers(0, 3_600_000_000)),
                  speed=float(rng.uniform(7.0, 11.0)))
-    # stop once long enough, but not before the last anchor's test region is crossed
-    return truncate(traj, max(length, through_anchors + config.test_half_width + config.window))
+    return truncate(traj, stop)
+
+
+RETRACE_LANE = LANE_OFFSETS[0]  # the inner lane: the nearest to the other direction's cars
+
+
+def _retrace(town: Town, config: SynthConfig, seed: int, r: int, spacing: float) -> Trajectory:
+    """Run ``r``'s drive when it retraces run ``config.retrace``: that run's streets from where it
+    stopped back to where it started, keeping right on the inner lane all the way (so 3.6 m from
+    the earlier car where it kept its inner lane), at run ``r``'s own speed and hour."""
+    assert config.retrace is not None
+    route, stop, _ = _plan(town, config, seed, config.retrace)
+    # the intersections the earlier run passed, up to the one it was driving towards when it stopped
+    # (its smoothed path cuts corners, so it got a little farther along the route than ``stop``)
+    along = _route_lengths(town, route)
+    last = min(int(np.searchsorted(along, stop + 1e-6)), len(route) - 1)
+    while last < len(route) - 1 and along[last] < stop + 2 * config.window:
+        last += 1  # a margin past the stop, trimmed below
+    back = route[:last + 1][::-1]
+
+    def drive_back(step: float, start: float = 0.0) -> Trajectory:  # the same draws whatever the spacing
+        rng = np.random.default_rng([seed, 200 + r])
+        return drive(town, back, step, rng, T0_US + r * DAY_US + int(rng.integers(0, 3_600_000_000)),
+                     speed=float(rng.uniform(7.0, 11.0)), lane=RETRACE_LANE, start=start)
+
+    # start level with the earlier run's last pose: found on half-metre poses, so every spacing
+    # starts at the same place; only the first stretch is searched (the route may cross itself)
+    fine = 0.5
+    end = _trajectory(town, config, seed, config.retrace, fine).xy[-1]
+    probe = drive_back(fine)
+    lead = probe.s <= along[last] - stop + 2 * config.window + 20.0
+    start = float(probe.s[lead][int(np.argmin(np.hypot(*(probe.xy[lead] - end).T)))])
+    return drive_back(spacing, start)
 
 
 def vehicle_attitude(town: Town, x: float, y: float, yaw: float) -> tuple[float, float]:
@@ -341,10 +407,18 @@ def revisit_stats(locations: dict[str, np.ndarray], radius: float = 25.0) -> dic
             "relative_heading_deg": bins}
 
 
+def _config_json(config: SynthConfig) -> dict:
+    """The config as written in dataset.json: ``retrace`` only where set (older datasets' bytes)."""
+    out = asdict(config)
+    if out["retrace"] is None:
+        del out["retrace"]
+    return out
+
+
 def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None, seed: int = 0,
                plot: str | Path | None = None, overwrite: bool = False, progress: bool = False,
                kind: str = "classic", sensors: tuple[str, ...] | None = None, scan_spacing: float | None = None,
-               attitude: str | None = None) -> dict:
+               attitude: str | None = None, retrace: int | None = None) -> dict:
     """Simulate a dataset and write it to ``out_dir`` (atomically: built aside, then renamed).
 
     Args:
@@ -359,11 +433,13 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
         sensors: raw-scan sensors, ``"name"`` or ``"name:handheld"`` (default ``("hdl64e",)``).
         scan_spacing: metres between raw scans along every run (default: a few per run).
         attitude: ``"level"`` or ``"terrain"`` (default: see :func:`size_config`).
+        retrace: an earlier run whose route the last run drives the other way round, on the
+            inner lane (opposite-direction revisits all along); None: the last run's own route.
 
     Returns:
         A summary: runs, submaps per run, raw scans, revisit statistics, test regions, seconds.
     """
-    config = size_config(size, runs, kind, sensors, scan_spacing, attitude)
+    config = size_config(size, runs, kind, sensors, scan_spacing, attitude, retrace)
     start = time.perf_counter()
     town = Town(config.town, seed)
     trajs = [_trajectory(town, config, seed, r) for r in range(config.runs)]
@@ -393,7 +469,7 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
                                   for name in config.sensors[1:]},
                 "frame": "east-north-up: x = easting, y = northing; heading/yaw counter-clockwise from east, radians",
                 "runs": sorted(per_run),
-                "config": asdict(config),
+                "config": _config_json(config),
                 "test_regions": regions,
                 "extent": list(town.extent),
             }
@@ -416,6 +492,8 @@ def synthesize(out_dir: str | Path, size: str = "small", runs: int | None = None
         "test_regions": regions,
         **revisit_stats(locs),
     }
+    if config.retrace is not None:
+        summary["retrace"] = {"run": _run_name(config.runs - 1), "of": _run_name(config.retrace)}
     if plot is not None:
         from sim.plot import plot_town
 

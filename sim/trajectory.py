@@ -97,18 +97,26 @@ def plan_route(town: Town, anchors: list[tuple[int, int]], min_length: float, rn
 
 
 def drive(town: Town, route: list[tuple[int, int]], spacing: float, rng: np.random.Generator,
-          t0_us: int, speed: float = 9.0, smooth: float = 9.0) -> Trajectory:
-    """Turn a route into poses every ``spacing`` metres, keeping right, with rounded corners."""
+          t0_us: int, speed: float = 9.0, smooth: float = 9.0, lane: float | None = None,
+          start: float = 0.0) -> Trajectory:
+    """Turn a route into poses every ``spacing`` metres, keeping right, with rounded corners.
+
+    ``lane``: metres right of the centreline on every street (no lane changes, and no draws
+    from ``rng`` for them); None: start on the inner lane and change lanes now and then.
+    ``start``: metres along the drive of the first pose, at ``t0_us`` (the car records from
+    there on; the same place whatever the spacing).
+    """
     step = 0.5
     dense = []
-    lane = LANE_OFFSETS[0]
+    fixed = lane is not None
+    lane = LANE_OFFSETS[0] if lane is None else float(lane)
     for a, b in zip(route[:-1], route[1:], strict=True):
         pa, pb = town.node_xy(*a), town.node_xy(*b)
         d = pb - pa
         length = float(np.linalg.norm(d))
         u = d / length
         right = np.array([u[1], -u[0]])
-        if rng.random() < 0.2:  # a lane change on this street
+        if not fixed and rng.random() < 0.2:  # a lane change on this street
             lane = LANE_OFFSETS[1] if lane == LANE_OFFSETS[0] else LANE_OFFSETS[0]
         s = np.arange(0.0, length, step)
         dense.append(pa + np.outer(s, u) + right * lane)
@@ -123,17 +131,20 @@ def drive(town: Town, route: list[tuple[int, int]], spacing: float, rng: np.rand
     arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
     grad = np.gradient(pts, axis=0)
     yaw_dense = np.unwrap(np.arctan2(grad[:, 1], grad[:, 0]))
-    s = np.arange(0.0, arc[-1], spacing)
+    if not 0.0 <= start < arc[-1]:
+        raise ValueError(f"drive: start {start:.1f} m is outside the {arc[-1]:.1f} m drive")
+    s = np.arange(float(start), arc[-1], spacing)
     xy = np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], axis=1)
     yaw = np.angle(np.exp(1j * np.interp(s, arc, yaw_dense)))
     # speed varies smoothly along the drive; time is the integral of ds / v
     v = speed * (1 + 0.25 * np.sin(s / 90.0 + rng.uniform(0, 2 * np.pi)))
     dt = np.r_[0.0, np.diff(s) / v[1:]]
     timestamp = t0_us + np.round(np.cumsum(dt) * 1e6).astype(np.int64)
-    return Trajectory(s=s, xy=xy, yaw=yaw, timestamp=timestamp)
+    return Trajectory(s=s - s[0], xy=xy, yaw=yaw, timestamp=timestamp)
 
 
 def truncate(traj: Trajectory, length: float) -> Trajectory:
     """The first ``length`` metres of a trajectory."""
     keep = traj.s <= length + 1e-9
     return Trajectory(traj.s[keep], traj.xy[keep], traj.yaw[keep], traj.timestamp[keep])
+

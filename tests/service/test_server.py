@@ -126,6 +126,7 @@ def test_demo_queries_find_rotated_places_and_rank_them(serve, index_dirs, tmp_p
     queries.append(Query("bad", bad, np.eye(4), "oxford", True))
     rows = run_queries(serve(), queries, index_dirs[0])
     assert [r["rank"] for r in rows[:2]] == [1, 1]
+    assert [r["desc_rank"] for r in rows[:2]] == [1, 1]  # first by descriptor too
     assert all(r["error_m"] == 0.0 and r["nearest_m"] == 0.0 for r in rows[:2])
     assert all(r["status"] in ("matched", "ambiguous", "unknown") for r in rows[:2])
     assert rows[2] == {"scan": "bad", "error": "scan_format"}
