@@ -4,7 +4,8 @@
              [--weights W] [--baseline-weights W] [--rotation none,yaw:180,so3|sweep]
              [--kitti ROOT] [--seed S] [--tag T]
     rpr-eval --protocol revisit --data DIR [--kitti ROOT] --out DIR [--gap S] [--radius 5,10]
-             [--revisit-modes within,across] [--max-scans N] [--verify [--verify-k 10] ...]
+             [--revisit-modes within,across] [--max-scans N] [--rerank K]
+             [--verify [--verify-k 10] ...]
 
 Results accumulate in ``OUT/results.json`` (one model per call is fine); ``results.md`` and
 ``recall.png`` are rewritten from all of them each time. On the real benchmark's folder (one
@@ -16,7 +17,10 @@ runs with velodyne/ and scan_poses.csv, a KITTI sequence or root, keyframe folde
 scans/ and poses.txt): query i searches the scans of its run at least --gap seconds older
 and the other runs in the same frame; a hit lies within --radius metres. It writes
 ``OUT/revisit.json``, ``revisit.md`` and ``revisit-pr-<source>.png`` (R@1/5/25, F1max and its
-precision-recall curve, opposite-direction revisits, per sensor profile). ``--verify`` adds
+precision-recall curve, opposite-direction revisits, per sensor profile). ``--rerank K`` adds
+rows ``<model>+reg``: each query's top K re-ordered by registration onto the query, as the
+service's ``verify=true`` does, with the share of queries whose answered pose is right
+(training/revisit_rerank.py). ``--verify`` adds
 the verified evaluation (training/verified_eval.py): a map built by rpr-index from part of
 the scans (held-out regions and other runs, or the first --map-fraction of a sequence),
 the top --verify-k of each query re-ranked by registration; ``OUT/verified.json``,
