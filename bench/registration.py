@@ -7,8 +7,8 @@ Prints, for the default configuration (and the fine-alignment variants):
 - success rate (rotation < 2 deg and translation < 0.5 m) and median rotation / translation
   error over KITTI pairs (frames a few metres apart in each of sequences 00-05) with the
   source unrotated, turned 180 degrees in yaw, and under a random SO(3) rotation;
-- inliers and fitness of the answers: a tilted scan is voxelised on a grid levelled to its
-  ground (``RegistrationConfig.level_min_tilt``); "axis-aligned grid" is the behaviour before;
+- inliers and fitness of the answers, with the default axis-aligned voxel grid and the opt-in
+  grid levelled to each scan's ground (``RegistrationConfig.level_min_tilt=0``) side by side;
 - the verification scenario of issue 12: one query's features computed once, then 10 stored
   candidates (read back from their compact arrays) registered onto it, ms per query, with the
   query turned 180 degrees in yaw or by a random SO(3) rotation.
@@ -102,8 +102,8 @@ def main() -> None:
 
     variants = {
         "GICP (default)": RegistrationConfig(),
-        # the grid before issue 12's levelling, on both sides (RegistrationConfig.level_min_tilt)
-        "GICP, axis-aligned grid": RegistrationConfig(level_min_tilt=None),
+        # the opt-in grid levelled to each cloud's ground, on both sides (RegistrationConfig.level_min_tilt)
+        "GICP, levelled grid": RegistrationConfig(level_min_tilt=0.0),
         "PLANE_ICP": RegistrationConfig(fine_method="PLANE_ICP"),
         "global only": RegistrationConfig(fine_method="none"),
         "fast: 40 m, 500 kp, PLANE_ICP": RegistrationConfig(
@@ -201,7 +201,7 @@ def main() -> None:
         "default (top 1 refined), 1 thread": (cfg, 1, "yaw180"),
         "default (top 1 refined), 2 threads": (cfg, 2, "yaw180"),
         "default, 2 threads, SO(3) query": (cfg, 2, "so3"),
-        "axis-aligned grid, 2 threads, SO(3) query": (variants["GICP, axis-aligned grid"], 2, "so3"),
+        "levelled grid, 2 threads, SO(3) query": (variants["GICP, levelled grid"], 2, "so3"),
         "early exit at 40 inliers, 1 thread": (
             dataclasses.replace(cfg, early_exit_inliers=40), 1, "yaw180"),
         "fast variant, 2 threads": (variants["fast: 40 m, 500 kp, PLANE_ICP"], 2, "yaw180"),
@@ -260,8 +260,8 @@ def main() -> None:
 
 
 def wide_grid_table(raw: dict, poses: dict) -> dict:
-    """The voxel grid levelled to each scan's ground (the default) against the axis-aligned
-    grid (``level_min_tilt=None``, before issue 12) on 60 KITTI pairs 3-9 frames apart: the 18
+    """The voxel grid levelled to each scan's ground (``level_min_tilt=0``, opt-in) against the
+    axis-aligned grid (the default) on 60 KITTI pairs 3-9 frames apart: the 18
     pairs of the main table are too few to tell the two apart at the 0.5 m success cut."""
     pairs = [(s, a, b) for s in SEQS for a in range(0, 10, 2) for b in range(a + 3, 10, 2)]
     print(f"\n| grid ({len(pairs)} pairs) | rotation | fine step | success | rot err deg p50 | "
@@ -269,7 +269,7 @@ def wide_grid_table(raw: dict, poses: dict) -> dict:
     out = {}
     for mode in ("none", "so3"):
         for fine in ("none", "GICP"):
-            for name, level in (("axis-aligned", None), ("levelled (default)", 0.0)):
+            for name, level in (("axis-aligned (default)", None), ("levelled", 0.0)):
                 vcfg = RegistrationConfig(fine_method=fine, level_min_tilt=level)
                 targets = {k: prepare(v, vcfg) for k, v in raw.items()}
                 err, inl, fit = [], [], []

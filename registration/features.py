@@ -397,7 +397,7 @@ def prepare_for_registration(
     normal_radius: float | None = None,
     feature_radius: float | None = None,
     max_keypoints: int = 1000,
-    level_min_tilt: float | None = 0.0,
+    level_min_tilt: float | None = None,
     on_points: Callable[[np.ndarray], None] | None = None,
 ) -> RegCloud:
     """Downsample a cloud and compute its normals and FPFH keypoint descriptors, once.
@@ -420,8 +420,8 @@ def prepare_for_registration(
         max_keypoints: how many points carry descriptors: the least planar ones, because
             bare ground and walls all look alike to FPFH and only add false matches.
         level_min_tilt: degrees; a ground tilted more than this gets the levelled grid
-            (0, the default: every cloud with a ground plane; None: always axis-aligned, the
-            behaviour before).
+            (0: every cloud with a ground plane; None, the default: always axis-aligned; see
+            :class:`registration.RegistrationConfig`).
         on_points: called with the cloud's final (N, 3) float32 points (``RegCloud.points``)
             just before the FPFH, the longest compiled step (no GIL): a caller can build other
             structures on them meanwhile (verify_candidates: small_gicp's, which hold the GIL).

@@ -58,18 +58,17 @@ class RegistrationConfig:
             an early exit trades the re-ranking among the rest (and noticing an ambiguous
             second place) for time, a choice for the caller.
         seed: RANSAC seed; the same seed gives the same result.
-        level_min_tilt: degrees; a cloud whose ground plane is tilted more than this from its
-            xy plane is voxelised on a grid levelled to that plane (the results are turned
-            back into the cloud's frame; see
-            :func:`~registration.features.prepare_for_registration`). The default 0 levels
-            every cloud with a ground plane (issue 12): on 60 KITTI pairs 3-9 frames apart
-            (``bench/registration.py --wide``) the mean inliers rose from 24.5 to 30.5 under
-            SO(3) and from 31.1 to 34.0 unrotated (scans a few metres apart differ by a degree
-            or two of ground tilt too), the GICP poses stayed 60/60 with the median
-            translation error 0.047 -> 0.042 m (SO(3)) and 0.051 -> 0.047 m (unrotated).
-            None is the axis-aligned grid of before; maps stored with it stay readable and
-            verify levelled queries as before (22.1 against 22.3 mean inliers on the bench's
-            18 pairs), but rebuilt maps gain the most.
+        level_min_tilt: degrees, or None (the default): a cloud whose ground plane is tilted
+            more than this from its xy plane is voxelised on a grid levelled to that plane (the
+            results are turned back into the cloud's frame; see
+            :func:`~registration.features.prepare_for_registration`); None keeps the
+            axis-aligned grid. Opt-in because the evidence is mixed: on 60 KITTI pairs 3-9
+            frames apart (``bench/registration.py --wide``) 0 raised mean inliers from 24.5 to
+            30.5 under SO(3) and from 31.1 to 34.0 unrotated, GICP poses 60/60 either way; on
+            simulated towns the revisit protocol was about even; on the real handheld Livox
+            keyframes the share of queries localised within 1 m fell from 83.4 to 74.9
+            (``eval/revisit-rerank-real/``), the plane fit levelling some scans by a wall.
+            Query and map should share the setting: levelling only one side gains nothing.
     """
 
     voxel: float = 1.0
@@ -89,7 +88,7 @@ class RegistrationConfig:
     fine_candidates: int | None = 1
     early_exit_inliers: int | None = None
     seed: int = 0
-    level_min_tilt: float | None = 0.0
+    level_min_tilt: float | None = None
 
     def __post_init__(self) -> None:
         if not self.voxel > 0:

@@ -279,23 +279,23 @@ def test_levelled_grid_cuts_a_tilted_copy_as_the_upright_scan():
     n = ground_normal(turned, 1.0, 3600.0)
     np.testing.assert_allclose(n, tilt @ [0.0, 0.0, 1.0], atol=1e-9)  # towards the sensor
     np.testing.assert_allclose(levelling_rotation(n) @ tilt, np.eye(3), atol=1e-9)
-    up = prepare(xyz)
-    tilted = prepare(turned)
+    level = RegistrationConfig(level_min_tilt=0.0)
+    up = prepare(xyz, level)
+    tilted = prepare(turned, level)
     assert len(tilted) == len(up)  # the same voxels ...
     np.testing.assert_allclose(tilted.points, up.points @ tilt.T.astype(np.float32), atol=1e-4)
     np.testing.assert_array_equal(tilted.keypoints, up.keypoints)
     np.testing.assert_allclose(tilted.features, up.features, atol=1e-3)
     # ... which the axis-aligned grid does not give (the behaviour before, still selectable)
-    old = prepare(turned, RegistrationConfig(level_min_tilt=None))
-    assert len(old) != len(up)
+    old = prepare(turned)
+    assert len(old) != len(up) and RegistrationConfig().level_min_tilt is None  # the default
     # a level cloud keeps its axis-aligned grid exactly when levelling is off or above its tilt
     same = prepare(xyz, RegistrationConfig(level_min_tilt=None))
     np.testing.assert_array_equal(same.points, prepare(xyz, RegistrationConfig(level_min_tilt=5.0)).points)
     # no plane holds a fifth of a blob: no levelling, the axis-aligned grid
     blob = np.random.default_rng(16).normal(0, 10, (20000, 3))
     assert ground_normal(blob, 1.0, 3600.0) is None
-    np.testing.assert_array_equal(prepare(blob).points,
-                                  prepare(blob, RegistrationConfig(level_min_tilt=None)).points)
+    np.testing.assert_array_equal(prepare(blob, level).points, prepare(blob).points)
 
 
 def Rotation_x(degrees: float) -> np.ndarray:
