@@ -82,17 +82,7 @@ def mutual_matches(
     d = fa @ fb.T  # a fresh array: overwritten with the distances
     ba = kernels.distances_and_column_nn(d, na, nb)
     ab = np.argmin(d, axis=1)
-    ia = np.nonzero(ba[ab] == np.arange(len(fa)))[0]
-    ib = ab[ia]
-    if len(ia) > max_matches:
-        rows = d[ia]
-        best = rows[np.arange(len(ia)), ib]
-        rows[np.arange(len(ia)), ib] = np.inf
-        second = rows.min(axis=1)
-        ratio = np.maximum(best, 0) / np.maximum(second, 1e-12)
-        order = np.argsort(ratio, kind="stable")[:max_matches]
-        ia, ib = ia[order], ib[order]
-    return ia, ib
+    return _mutual_and_ranked(d, ab, ba, max_matches)
 
 
 def _mutual_matches_numpy(
@@ -104,7 +94,16 @@ def _mutual_matches_numpy(
     d = (fa * fa).sum(1)[:, None] + (fb * fb).sum(1)[None, :] - 2.0 * (fa @ fb.T)
     ab = np.argmin(d, axis=1)
     ba = np.argmin(d, axis=0)
-    ia = np.nonzero(ba[ab] == np.arange(len(fa)))[0]
+    return _mutual_and_ranked(d, ab, ba, max_matches)
+
+
+def _mutual_and_ranked(d: np.ndarray, ab: np.ndarray, ba: np.ndarray, max_matches: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The mutual pairs of row minima ``ab`` and column minima ``ba`` of the (A, B) distances
+    ``d``, the ``max_matches`` best by nearest-to-second-nearest ratio first when there are more
+    (the rows of ``d`` involved are copied, not changed). Both forms of :func:`mutual_matches`
+    end here."""
+    ia = np.nonzero(ba[ab] == np.arange(len(ab)))[0]
     ib = ab[ia]
     if len(ia) > max_matches:
         rows = d[ia]
