@@ -377,7 +377,7 @@ def _query(args) -> int:
         out: dict = {"index_id": idx.index_id, "scan": str(args.scan),
                "results": [{"rank": n + 1, "score": s, **r.to_dict()} for n, (s, r) in enumerate(hits)]}
         if verdict is not None:
-            best = verdict.candidates[0] if verdict.candidates else None
+            best = verdict.best
             out.update(status=verdict.status, confidence=verdict.confidence, verify_ms=round(verdict.verify_ms, 1),
                        pose=None if best is None or best.pose is None else best.pose.tolist(),
                        fitness=None if best is None else best.fitness, inliers=None if best is None else best.inliers)
@@ -388,7 +388,7 @@ def _query(args) -> int:
         yaw = "" if r.yaw is None else f"{r.yaw:7.3f}"
         print(f"{n + 1:>4} {r.id:>7} {s:7.4f} {r.run:<12} {r.timestamp:>17} {r.x:10.2f} {r.y:10.2f} {r.z:8.2f} {yaw:>7}")
     if verdict is not None:
-        best = verdict.candidates[0] if verdict.candidates else None
+        best = verdict.best
         print(f"status {verdict.status}, confidence {verdict.confidence:.3f}, verified {len(verdict.candidates)} "
               f"candidates in {verdict.verify_ms:.0f} ms")
         if best is not None and best.pose is not None:

@@ -3,7 +3,9 @@
 The descriptor search proposes the top-k entries; each is registered against the query
 (:mod:`registration`, any relative rotation), scored, and the list re-ranked by that score.
 The best candidate's transform composed with its stored pose is the query's pose in the map
-frame. A confidence in [0, 1] comes from a logistic fit of the score on the map's own revisits
+frame. The candidates are then answered nearest that pose first (:func:`nearest_first`): the
+best-registered entry is often a neighbour a few metres on (more overlap, or a denser scan),
+while the entry the robot stands at is the one it wants on top. A confidence in [0, 1] comes from a logistic fit of the score on the map's own revisits
 (:func:`calibrate`, stored in the manifest's ``calibration``); below the calibrated threshold
 the answer is ``unknown``, and two strong candidates at different places make it ``ambiguous``.
 """
@@ -54,10 +56,18 @@ class VerifiedCandidate:
 
 @dataclass(frozen=True)
 class Verdict:
+    """What verification concluded.
+
+    ``best`` is the candidate whose registration scored highest: its ``pose`` is the answer's.
+    ``candidates`` is the answer's order: nearest that pose first where its registration was
+    refined (:func:`rescore`), else by score; ``candidates[0]`` need not be ``best``.
+    """
+
     status: str  # "matched", "ambiguous" or "unknown"
     confidence: float
-    candidates: list[VerifiedCandidate]  # re-ranked, best first
+    candidates: list[VerifiedCandidate]
     verify_ms: float
+    best: VerifiedCandidate | None = None
 
 
 def record_pose(record: SubmapRecord) -> np.ndarray | None:
@@ -139,15 +149,19 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
             offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan))
     by_id = {r.id: r for r in records if r is not None}
     verdict = rescore(verified, by_id, cal)
-    return Verdict(verdict.status, verdict.confidence, verdict.candidates, (time.perf_counter() - t0) * 1e3)
+    return replace(verdict, verify_ms=(time.perf_counter() - t0) * 1e3)
 
 
 def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, SubmapRecord],
-            calibration: dict) -> Verdict:
+            calibration: dict, near_min_inliers: int = RegistrationConfig.fine_min_inliers) -> Verdict:
     """Confidences, order and status of registered candidates under ``calibration``.
 
     What :func:`verify` does after registration; separate so that one registration can be
     judged under several calibrations (the evaluation compares the old fit with the model).
+    The best-scoring candidate gives the pose; where it has at least ``near_min_inliers``
+    (those the fine step refines), the list is ordered nearest that pose first, whatever the
+    status: the order is the best estimate of where the query is, and the status says how far
+    to trust it (``pose`` is answered only when trusted).
     """
     scored = []
     for v in candidates:
@@ -161,8 +175,28 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     # re-ranked by confidence (the model weighs inliers with the other evidence), then inliers;
     # under the default one-feature (inlier) calibration the order is as it was before the model
     out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
-    status, best = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
-    return Verdict(status, best, out, 0.0)
+    status, conf = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
+    best = out[0] if out else None
+    if best is not None and best.pose is not None and best.inliers >= near_min_inliers:
+        out = nearest_first(out, records_by_id, best.pose[:3, 3])
+    return Verdict(status, conf, out, 0.0, best)
+
+
+def nearest_first(candidates: list[VerifiedCandidate], records_by_id: dict[int, SubmapRecord],
+                  position: np.ndarray) -> list[VerifiedCandidate]:
+    """``candidates`` by the distance of their stored position from ``position`` (the verified
+    pose's, map frame), nearest first; ties, and entries without a record (last), keep their order.
+
+    Measured on the revisit protocol (``rpr-eval --rerank``, rows ``+pose`` against ``+reg``):
+    the right place came first more often, the pose answered being the same.
+    """
+    def distance(v: VerifiedCandidate) -> float:
+        rec = records_by_id.get(v.id)
+        if rec is None:
+            return math.inf
+        return math.dist((rec.x, rec.y, rec.z), (float(position[0]), float(position[1]), float(position[2])))
+
+    return sorted(candidates, key=distance)  # stable: equal distances keep the score order
 
 
 _BLAS_LIMITED = False

@@ -57,7 +57,7 @@ def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: 
     seen = {m.id for m in checked}
     rest = [m for m in matches if m.id not in seen]  # unchecked: no stored cloud, or past verify_k
     reranked = [m.model_copy(update={"rank": n}) for n, m in enumerate(checked + rest, start=1)]
-    best = verdict.candidates[0] if verdict.candidates else None
+    best = verdict.best  # the pose's candidate; a matched answer lists the entry nearest it first
     trusted = verdict.status in ("matched", "ambiguous")
     pose = pose_of(best.pose) if best is not None and best.pose is not None and trusted else None
     scale = None if best is None else ("metric" if best.metric else "normalised")

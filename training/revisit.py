@@ -507,7 +507,9 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
     ``on_setting`` the results so far after each setting (to write a report a long run keeps).
     ``rerank`` > 0 adds, for each method named in ``rerank_methods`` (default: all), a row
     ``<name>+reg`` whose top ``rerank`` are re-ordered by registration
-    (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``).
+    (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``),
+    and a row ``<name>+pose`` whose top ``rerank`` are ordered by distance from the verified
+    pose where the best registration is trusted.
     """
     rows, failures, timings = [], {}, {}
     for text in settings:
@@ -534,6 +536,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                 rr = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress)
                 timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
                 answers.append((f"{method.name}+reg", rr.found, rr.top1_distance, rr.localised()))
+                answers.append((f"{method.name}+pose", rr.found_near, rr.top1_distance, rr.localised()))
             for name, found, top1, *localised in answers:
                 rows += _score_rows(data, name, setting, found, top1, *localised)
         if on_setting is not None:

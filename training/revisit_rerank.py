@@ -7,6 +7,12 @@ and the ``k`` are re-ordered by inlier count, then fitness, then descriptor rank
 the service's default (inlier) calibration. Ranks beyond ``k`` keep the descriptor's order, so
 recall@k and beyond are unchanged and recall@1 after re-ranking is bounded by recall@k before.
 
+A second order, ``found_near``, is what a robot wants on top once the pose is verified: the
+candidates sorted by the distance of their stored position from the query's position that the
+best registration gives (:func:`order_near_pose`), as the service lists its matches. It is
+used where that registration was refined (at least ``fine_min_inliers`` global inliers);
+elsewhere the inlier order stands. The pose answered is the best registration's either way.
+
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
 minus its inlier count: more inliers, a more confident answer.
 
@@ -38,6 +44,7 @@ class Reranked(NamedTuple):
     found: list[np.ndarray]  # candidate indices, the top k re-ordered
     top1_distance: np.ndarray  # (n,) minus the top-1's inliers; NaN without an answer
     pose_error: np.ndarray  # (n, 2) metres and degrees of the top-1's pose; NaN without one
+    found_near: list[np.ndarray]  # the top k by distance from the trusted verified pose
 
     def localised(self) -> np.ndarray:
         """(n,) bool: the top-1's pose within LOCALISED_M and LOCALISED_DEG of the truth."""
@@ -46,7 +53,8 @@ class Reranked(NamedTuple):
 
 
 def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray], k: int = DEFAULT_RERANK_K,
-                           seed: int = 0, config=None, progress: bool = False) -> Reranked:
+                           seed: int = 0, config=None, progress: bool = False,
+                           trusted_inliers: int | None = None) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -56,6 +64,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         found: per query, candidate indices best first (:func:`training.revisit.search_candidates`).
         k: how many of each list are registered and re-ordered.
         config: :class:`registration.RegistrationConfig` (default: the service's).
+        trusted_inliers: the best registration's inliers from which its pose orders
+            ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
 
     Returns:
         A :class:`Reranked`.
@@ -74,6 +84,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
     cfg = config or RegistrationConfig()
+    if trusted_inliers is None:
+        trusted_inliers = cfg.fine_min_inliers
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
     clouds: dict[int, object] = {}
 
@@ -88,6 +100,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         return clouds[i]
 
     out: list[np.ndarray] = []
+    near: list[np.ndarray] = []
     top1 = np.full(len(found), np.nan)
     pose_error = np.full((len(found), 2), np.nan)
     turn: dict[int, np.ndarray] = {}
@@ -102,6 +115,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         cand = np.asarray(cand)
         if not len(cand):
             out.append(cand)
+            near.append(cand)
             continue
         head, tail = cand[:k], cand[k:]
         query = cloud(i)
@@ -117,14 +131,26 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         order = sorted(range(len(head)), key=lambda j: (-inliers[j], -fitness[j], j))
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -float(inliers[order[0]])
+        ranked = head[order]
         if order[0] in transforms:
             c = int(head[order[0]])
             # the transform takes the turned query into the turned candidate's frame
             est = scans[c].pose @ np.linalg.inv(rotation(c)) @ transforms[order[0]] @ rotation(i)
             pose_error[i] = _pose_error(est, scans[i].pose)
+            if inliers[order[0]] >= trusted_inliers:
+                positions = np.array([scans[int(c)].pose[:3, 3] for c in ranked])
+                ranked = ranked[order_near_pose(positions, est[:3, 3])]
+        near.append(np.concatenate([ranked, tail]))
         bar.update(1)
     bar.close()
-    return Reranked(out, top1, pose_error)
+    return Reranked(out, top1, pose_error, near)
+
+
+def order_near_pose(positions: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """Indices of ``positions`` (m, 3) by distance from ``position``, nearest first; ties keep
+    their given order (the registration score's)."""
+    d = np.linalg.norm(np.asarray(positions, np.float64) - np.asarray(position, np.float64), axis=1)
+    return np.argsort(d, kind="stable")
 
 
 def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:

@@ -320,8 +320,8 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                         order_ids = ids[np.argsort(-sims, kind="stable")[:SEARCH_DEPTH]]
                     right = [bool(near[row_of[int(c)]]) for c in order_ids]
                     verdict = verify(mi, points, [int(c) for c in order_ids[:k]], calibration=cal)
-                    best = verdict.candidates[0] if verdict.candidates else None
-                    right_after = best is not None and bool(near[row_of[int(best.id)]])
+                    best = verdict.best  # whose pose is answered; candidates[0] is the answer's entry
+                    right_after = bool(verdict.candidates) and bool(near[row_of[int(verdict.candidates[0].id)]])
                     sim_of = {int(c): float(sims[row_of[int(c)]]) for c in order_ids} if cloud is not None else {}
                     rec = {"scan": q.key, "mapped": mapped, "unmapped": bool(dist.min() > unmapped_radius),
                            "nearest_map_m": round(float(dist.min()), 2), "opposite": opposite,
@@ -341,8 +341,8 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                         if c is None:
                             continue
                         again = rescore(verdict.candidates, rec_by_id, c)
-                        b2 = again.candidates[0] if again.candidates else None
-                        ok = b2 is not None and bool(near[row_of[int(b2.id)]])
+                        b2 = again.best
+                        ok = bool(again.candidates) and bool(near[row_of[int(again.candidates[0].id)]])
                         under = {"status": again.status, "confidence": round(again.confidence, 6),
                                  "right_after": ok, "unknown": again.status == "unknown",
                                  "not_matched": again.status != "matched",

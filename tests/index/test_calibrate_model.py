@@ -212,11 +212,15 @@ def test_calibrate_writes_a_calibration_verify_applies(livox_index, tmp_path, me
         rec = mi.get(70)
         points = read_scan(rec.source, "pcd")
         verdict = verify(mi, points, [60, 30, 100, 10, 69], calibration=mi.calibration)
-        again = rescore(list(reversed(verdict.candidates)), {r.id: r for r in mi.records()}, mi.calibration)
+        records = {r.id: r for r in mi.records()}
+        again = rescore(list(reversed(verdict.candidates)), records, mi.calibration)
+        plain = rescore(verdict.candidates, records, mi.calibration, near_min_inliers=10**9)
     assert [c.id for c in again.candidates] == [c.id for c in verdict.candidates]
     assert (again.status, again.confidence) == (verdict.status, pytest.approx(verdict.confidence))
     confs = [c.confidence for c in verdict.candidates]
-    assert confs == sorted(confs, reverse=True) and all(0 <= c <= 1 for c in confs)
+    assert verdict.best.confidence == max(confs) and all(0 <= c <= 1 for c in confs)
+    plain_confs = [c.confidence for c in plain.candidates]  # by score, not nearest the pose first
+    assert plain_confs == sorted(plain_confs, reverse=True) and plain.best.id == verdict.best.id
     if method == "inliers":
         assert confs == pytest.approx([confidence_of(c.inliers, c.fitness, cal) for c in verdict.candidates])
     assert verdict.status == ("unknown" if verdict.confidence < cal["threshold"] else verdict.status)

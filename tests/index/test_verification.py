@@ -61,10 +61,48 @@ def test_an_unmapped_frame_gets_its_6dof_pose_at_any_rotation(kitti_even, rotati
     with MapIndex.open(idx_dir, expected_spec=None) as mi:
         verdict = verify(mi, points, [0, 8, 2, 6, 4])  # the descriptor order need not be right
         truth = record_pose(read_map_record(items[5])) @ undo
-    best = verdict.candidates[0]
+    best = verdict.best
     assert best.id in (4, 6) and verdict.status == "matched" and best.metric
     metres, degrees = _pose_error(best.pose, truth)
     assert metres < 0.2 and degrees < 1.0, (metres, degrees)
+    # a matched answer lists the entries nearest the verified pose first
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        recs = {r.id: r for r in mi.metadata([c.id for c in verdict.candidates])}
+    dist = [np.linalg.norm(np.array([recs[c.id].x, recs[c.id].y, recs[c.id].z]) - best.pose[:3, 3])
+            for c in verdict.candidates]
+    assert dist == sorted(dist) and verdict.candidates[0].id in (4, 6)
+
+
+def _candidate(cid, inliers, pose_x):
+    from index.verification import VerifiedCandidate
+
+    pose = np.eye(4)
+    pose[0, 3] = pose_x
+    return VerifiedCandidate(id=cid, rank_before=cid, transform=np.eye(4), pose=pose, fitness=0.5,
+                             inliers=inliers, rmse=0.3, confidence=0.0, metric=True, time_ms=1.0,
+                             correspondences=100, offset_m=1.0)
+
+
+def _record(cid, x):
+    from index.records import SubmapRecord
+
+    return SubmapRecord(id=cid, source="s", run="r", timestamp=cid, x=x, y=0.0, z=0.0, qw=None, qx=None, qy=None,
+                        qz=None, yaw=None)
+
+
+@pytest.mark.parametrize("inliers", [40, 8, 4])
+def test_the_entry_nearest_the_verified_pose_comes_first(inliers):
+    """The best registration (entry 0, 7 m behind the query) places the query at x = 7; entry 1
+    sits at x = 6.5 with fewer inliers: entry 1 first, the pose still entry 0's, matched (40) or
+    not (8). Below the fine step's 5 inliers the pose orders nothing: the score's order stands."""
+    from index.verification import DEFAULT_CALIBRATION, rescore
+
+    records = {0: _record(0, 0.0), 1: _record(1, 6.5), 2: _record(2, 30.0)}
+    cands = [_candidate(0, inliers, 7.0), _candidate(1, inliers // 2, 7.1), _candidate(2, 1, 7.0)]
+    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    assert verdict.best.id == 0 and verdict.best.pose[0, 3] == 7.0
+    assert verdict.status == ("matched" if inliers == 40 else "unknown")
+    assert [c.id for c in verdict.candidates] == ([1, 0, 2] if inliers >= 5 else [0, 1, 2])
 
 
 def read_map_record(item):

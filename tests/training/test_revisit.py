@@ -254,8 +254,19 @@ def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_fi
     # the answer's pose: the candidate's pose and the registration, both scans turned 180 deg
     assert rr.pose_error[q, 0] < 0.3 and rr.pose_error[q, 1] < 2 and rr.localised()[q]
     assert np.isnan(rr.pose_error[0]).all() and not rr.localised()[0]
+    # ordered by distance from that pose: the revisit, then the far ones by distance; rank 4 stays
+    dist_from_pose = np.linalg.norm(pos[rr.found_near[q][:3]] - pos[q], axis=1)
+    assert rr.found_near[q][0] == near and list(dist_from_pose) == sorted(dist_from_pose)
+    assert rr.found_near[q][3] == far[2] and not len(rr.found_near[0])
     with pytest.raises(ValueError, match="at least 1"):
         rerank_by_registration(scans, setting, found, k=0)
+
+
+def test_order_near_pose_sorts_by_distance_and_keeps_ties_in_score_order():
+    from training.revisit_rerank import order_near_pose
+
+    positions = np.array([[7.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0], [30.0, 0, 0]])
+    assert order_near_pose(positions, np.zeros(3)).tolist() == [1, 2, 0, 3]
 
 
 def test_cli_rerank_adds_registration_rows(toy, tmp_path):
@@ -270,6 +281,8 @@ def test_cli_rerank_adds_registration_rows(toy, tmp_path):
     # the top 3 only change order, so the top 5 and 25 hold the same scans
     assert reg["recall_at_5"] == plain["recall_at_5"] and reg["recall_at_25"] == plain["recall_at_25"]
     assert "localised_at_1" not in plain and reg["localised_at_1"] >= 50
+    near = {r["model"]: r for r in rows}["scancontext+pose"]["radii"]["5"]
+    assert near["recall_at_25"] == plain["recall_at_25"] and near["localised_at_1"] == reg["localised_at_1"]
     assert "| localised |" in (out / "revisit.md").read_text()
     assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "-1", "--out", str(out)]) == 8
 
