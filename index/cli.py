@@ -369,7 +369,12 @@ def _query(args) -> int:
                              calibration=idx.calibration)
             score_of = {r.id: s for s, r in hits}
             rec_of = {r.id: r for _, r in hits}
-            verified = [(score_of[v.id], rec_of[v.id]) for v in verdict.candidates]
+            added = [v.id for v in verdict.candidates if v.id not in rec_of]  # found at the verified pose
+            if added:
+                score_of.update(idx.scores(descriptor[0], added))
+                rec_of.update((r.id, r) for r in idx.metadata(added) if r is not None)
+            verified = [(score_of[v.id], rec_of[v.id]) for v in verdict.candidates
+                        if v.id in score_of and v.id in rec_of]
             hits = (verified + [h for h in hits if h[1].id not in {v.id for v in verdict.candidates}])[:args.k]
         else:
             hits = hits[:args.k]

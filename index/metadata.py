@@ -22,6 +22,7 @@ CREATE TABLE submaps (
     qw REAL, qx REAL, qy REAL, qz REAL, yaw REAL
 );
 CREATE INDEX submaps_run_time ON submaps (run, timestamp);
+CREATE INDEX submaps_xy ON submaps (x, y);
 """
 _COLUMNS = ", ".join(FIELDS)
 
@@ -85,6 +86,23 @@ class MetadataReader:
         with self._lock:
             rows = self._con.execute(f"SELECT {_COLUMNS} FROM submaps ORDER BY id").fetchall()
         return [SubmapRecord(*row) for row in rows]
+
+    def within(self, x: float, y: float, z: float, radius: float) -> list[tuple[float, SubmapRecord]]:
+        """(distance, record) of the entries within ``radius`` metres (3D) of (x, y, z), nearest
+        first. A range on the (x, y) index where the database has one (built since it was
+        added), else a scan of the table."""
+        with self._lock:
+            rows = self._con.execute(
+                f"SELECT {_COLUMNS} FROM submaps WHERE x BETWEEN ? AND ? AND y BETWEEN ? AND ?",
+                (x - radius, x + radius, y - radius, y + radius)).fetchall()
+        out = []
+        for row in rows:
+            rec = SubmapRecord(*row)
+            d = ((rec.x - x) ** 2 + (rec.y - y) ** 2 + (rec.z - z) ** 2) ** 0.5
+            if d <= radius:
+                out.append((d, rec))
+        out.sort(key=lambda t: (t[0], t[1].id))
+        return out
 
     def lookup(self, ids: Iterable[int]) -> dict[int, SubmapRecord]:
         """Records by id for the ids that exist (unknown ids are simply absent)."""

@@ -177,6 +177,34 @@ class MapIndex:
         found = self._meta.lookup(ids)
         return [found.get(i) for i in ids]
 
+    def within(self, position, radius_m: float) -> list[tuple[float, SubmapRecord]]:
+        """(distance, record) of the entries within ``radius_m`` metres of ``position`` (x, y, z,
+        map frame), nearest first."""
+        x, y, z = (float(v) for v in position)
+        return self._meta.within(x, y, z, float(radius_m))
+
+    def scores(self, descriptor: np.ndarray, ids: Iterable[int]) -> dict[int, float]:
+        """The similarity of ``descriptor`` to the stored descriptor of each of ``ids`` the index
+        holds, also of entries a search did not return (an ivfpq index answers its stored
+        float16 copy's, the one it re-ranks with)."""
+        import faiss
+
+        q = np.asarray(descriptor, np.float32).ravel()
+        out: dict[int, float] = {}
+        missing = []
+        for i in {int(v) for v in ids}:
+            try:
+                out[i] = float(np.dot(self.faiss_index.reconstruct(i), q))
+            except RuntimeError:  # unknown id, or an IVF index without a direct map
+                missing.append(i)
+        if missing and self.kind == "ivf" and self.faiss_index.ntotal:
+            inner = faiss.downcast_index(self.faiss_index.index)
+            params = faiss.SearchParametersIVF(sel=faiss.IDSelectorBatch(np.asarray(missing, np.int64)),
+                                               nprobe=inner.nlist)  # every list: the ids may lie anywhere
+            sc, found = self.faiss_index.search(q[None], len(missing), params=params)
+            out.update((int(i), float(v)) for v, i in zip(sc[0], found[0], strict=True) if i >= 0)
+        return out
+
     def get(self, submap_id: int) -> SubmapRecord | None:
         """The record of one submap id, or None."""
         return self._meta.lookup([submap_id]).get(int(submap_id))

@@ -32,6 +32,9 @@ from registration import prepare as prepare_registration
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py). Calibrate a
 # map to replace it by its own fit.
+# A trusted pose looks up the map's entries this close (metres) for one nearer than the candidates.
+NEAR_POSE_RADIUS_M = 10.0
+
 DEFAULT_CALIBRATION: dict[str, Any] = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
                        "target_precision": None, "samples": 0}
 
@@ -41,7 +44,7 @@ class VerifiedCandidate:
     """One candidate after registration."""
 
     id: int
-    rank_before: int  # 0-based rank in the descriptor search
+    rank_before: int  # 0-based rank in the descriptor search; -1: found at the verified pose
     transform: np.ndarray  # 4x4, query points -> candidate frame
     pose: np.ndarray | None  # 4x4, the query's sensor pose in the map frame (None: entry has no pose)
     fitness: float
@@ -135,21 +138,54 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
     clouds = [RegCloud.from_compact(s.arrays) for _, _, s in entries]
     results = verify_candidates(query, clouds, cfg, workers=workers)
     records = map_index.metadata([cid for _, cid, _ in entries])
-    verified = []
-    for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True):
-        transform = r.transform.copy()
-        if not stored.metric:
-            transform[:3, 3] /= stored.unit  # back into the entry's normalised units
-        base = record_pose(rec) if rec is not None else None
-        pose = base @ transform if base is not None and stored.metric else None
-        verified.append(VerifiedCandidate(
-            id=cid, rank_before=rank, transform=transform, pose=pose, fitness=float(r.fitness),
-            inliers=int(r.inliers), rmse=float(r.rmse), confidence=0.0, metric=stored.metric,
-            time_ms=float(r.time_ms), correspondences=int(r.correspondences),
-            offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan))
+    verified = [_verified(rank, cid, stored, r, rec)
+                for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True)]
     by_id = {r.id: r for r in records if r is not None}
     verdict = rescore(verified, by_id, cal)
+    extra = _entry_at_pose(map_index, verdict, by_id)
+    if extra is not None:  # the map holds an entry nearer the trusted pose than any candidate
+        stored = map_index.cloud(extra.id)
+        [r] = verify_candidates(query, [RegCloud.from_compact(stored.arrays)], cfg)
+        by_id[extra.id] = extra
+        verdict = rescore([*verified, _verified(-1, extra.id, stored, r, extra)], by_id, cal)
     return replace(verdict, verify_ms=(time.perf_counter() - t0) * 1e3)
+
+
+def _verified(rank: int, cid: int, stored, r, rec: SubmapRecord | None) -> VerifiedCandidate:
+    """A registration result as a candidate of the answer (pose in the map frame where metric)."""
+    transform = r.transform.copy()
+    if not stored.metric:
+        transform[:3, 3] /= stored.unit  # back into the entry's normalised units
+    base = record_pose(rec) if rec is not None else None
+    pose = base @ transform if base is not None and stored.metric else None
+    return VerifiedCandidate(
+        id=cid, rank_before=rank, transform=transform, pose=pose, fitness=float(r.fitness),
+        inliers=int(r.inliers), rmse=float(r.rmse), confidence=0.0, metric=stored.metric,
+        time_ms=float(r.time_ms), correspondences=int(r.correspondences),
+        offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan)
+
+
+def _entry_at_pose(map_index, verdict: Verdict, records_by_id: dict[int, SubmapRecord]) -> SubmapRecord | None:
+    """The map's entry nearest a trusted verified pose, where it is none of the candidates and
+    nearer than all of them (within :data:`NEAR_POSE_RADIUS_M`, with a stored cloud).
+
+    The descriptor may rank the entry the query stands at below ``k`` (measured: the demo's
+    opposite-direction scans at descriptor ranks 21 and 22, their poses verified through an
+    entry 7 m on); once the pose is trusted the map's own poses say which entry that is.
+    """
+    best = verdict.best
+    if verdict.status not in ("matched", "ambiguous") or best is None or best.pose is None:
+        return None
+    near = map_index.within(best.pose[:3, 3], NEAR_POSE_RADIUS_M)
+    if not near:
+        return None
+    dist, rec = near[0]
+    if rec.id in {c.id for c in verdict.candidates} or map_index.cloud(rec.id) is None:
+        return None
+    position = best.pose[:3, 3]
+    nearest = min((math.dist((r.x, r.y, r.z), position) for r in
+                   (records_by_id.get(c.id) for c in verdict.candidates) if r is not None), default=math.inf)
+    return rec if dist < nearest else None
 
 
 def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, SubmapRecord],

@@ -41,17 +41,29 @@ def pose_of(matrix: np.ndarray) -> Pose:
 
 
 def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: int,
-                   threads: int = 1) -> Verified:
-    """Register the query against its top ``verify_k`` matches and re-rank them (CPU work)."""
+                   threads: int = 1, descriptor: np.ndarray | None = None) -> Verified:
+    """Register the query against its top ``verify_k`` matches and re-rank them (CPU work).
+
+    ``descriptor`` (the query's) scores an entry that verification adds at the trusted pose, one
+    the search did not return (:func:`index.verification.verify`); without it such an entry is
+    left out of the matches.
+    """
     from index.verification import verify
 
     head = matches[:verify_k]
     verdict = verify(index, raw, [m.id for m in head], calibration=index.calibration,
                      workers=threads)
-    by_id = {m.id: m for m in head}
+    by_id = {m.id: m for m in matches}  # an entry added at the pose may be a match past verify_k
+    rank_of = {m.id: n for n, m in enumerate(matches, start=1)}
+    added = [c.id for c in verdict.candidates if c.id not in by_id]
+    if added:
+        by_id.update(_matches_at_pose(index, added, descriptor))
     checked = []
     for c in verdict.candidates:
-        check = Check(rank_before=c.rank_before + 1, inliers=c.inliers, fitness=c.fitness,
+        if c.id not in by_id:
+            continue
+        check = Check(rank_before=c.rank_before + 1 if c.rank_before >= 0 else rank_of.get(c.id, 0),
+                      inliers=c.inliers, fitness=c.fitness,
                       rmse=c.rmse if math.isfinite(c.rmse) else None, confidence=c.confidence)
         checked.append(by_id[c.id].model_copy(update={"check": check}))
     seen = {m.id for m in checked}
@@ -64,6 +76,22 @@ def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: 
     return Verified(reranked, verdict.status, verdict.confidence, pose,
                     None if best is None else best.fitness, None if best is None else best.inliers,
                     scale, verdict.verify_ms)
+
+
+def _matches_at_pose(index: Any, ids: list[int], descriptor: np.ndarray | None) -> dict[int, Match]:
+    """Matches for entries the search did not return, scored by the query's descriptor."""
+    from model.spec import DESCRIPTOR_SPEC
+    from service.routers.common import to_submap
+
+    scores = index.scores(descriptor, ids) if descriptor is not None else {}
+    out = {}
+    for r in index.metadata(ids):
+        if r is None or r.id not in scores:
+            continue
+        sc = scores[r.id]
+        out[r.id] = Match(**to_submap(r, index).model_dump(), rank=0, score=sc,
+                          distance=float(DESCRIPTOR_SPEC.distance_from_score(sc)))
+    return out
 
 
 def answer_of(matches: list[Match], verified: Verified | None) -> Answer:

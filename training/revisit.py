@@ -509,7 +509,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
     ``<name>+reg`` whose top ``rerank`` are re-ordered by registration
     (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``),
     and a row ``<name>+pose`` whose top ``rerank`` are ordered by distance from the verified
-    pose where the best registration is trusted.
+    pose, as the service answers (a trusted pose brings the pool's nearest scan to the top).
     """
     rows, failures, timings = [], {}, {}
     for text in settings:
@@ -533,7 +533,9 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                 from training.revisit_rerank import rerank_by_registration
 
                 t0 = time.perf_counter()
-                rr = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress)
+                pools = [c[valid[c]] for c in data.candidates]
+                rr = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress,
+                                            pools=pools)
                 timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
                 answers.append((f"{method.name}+reg", rr.found, rr.top1_distance, rr.localised()))
                 answers.append((f"{method.name}+pose", rr.found_near, rr.top1_distance, rr.localised()))

@@ -11,7 +11,11 @@ A second order, ``found_near``, is what a robot wants on top once the pose is ve
 candidates sorted by the distance of their stored position from the query's position that the
 best registration gives (:func:`order_near_pose`), as the service lists its matches. It is
 used where that registration was refined (at least ``fine_min_inliers`` global inliers);
-elsewhere the inlier order stands. The pose answered is the best registration's either way.
+elsewhere the inlier order stands. Where the pose is trusted (the default calibration's
+"matched", :func:`matched_inliers`) and the query's own candidate pool (``pools``) holds a scan
+nearer that pose than every candidate (within ``NEAR_POSE_RADIUS_M``), that scan comes first, as
+the service adds the map's entry at a trusted pose. The pose answered is the best
+registration's either way.
 
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
 minus its inlier count: more inliers, a more confident answer.
@@ -54,7 +58,8 @@ class Reranked(NamedTuple):
 
 def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray], k: int = DEFAULT_RERANK_K,
                            seed: int = 0, config=None, progress: bool = False,
-                           trusted_inliers: int | None = None) -> Reranked:
+                           trusted_inliers: int | None = None,
+                           pools: Sequence[np.ndarray] | None = None) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -66,6 +71,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         config: :class:`registration.RegistrationConfig` (default: the service's).
         trusted_inliers: the best registration's inliers from which its pose orders
             ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
+        pools: per query, every scan it may be answered with (the protocol's candidates): where
+            given, a trusted pose may bring the pool's scan nearest it to the top.
 
     Returns:
         A :class:`Reranked`.
@@ -86,6 +93,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
     cfg = config or RegistrationConfig()
     if trusted_inliers is None:
         trusted_inliers = cfg.fine_min_inliers
+    lookup_inliers = matched_inliers()
+    from index.verification import NEAR_POSE_RADIUS_M
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
     clouds: dict[int, object] = {}
 
@@ -140,10 +149,26 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             if inliers[order[0]] >= trusted_inliers:
                 positions = np.array([scans[int(c)].pose[:3, 3] for c in ranked])
                 ranked = ranked[order_near_pose(positions, est[:3, 3])]
+                if pools is not None and inliers[order[0]] >= lookup_inliers and len(pools[i]):
+                    pool = np.asarray(pools[i])
+                    d = np.linalg.norm(np.array([scans[int(c)].pose[:3, 3] for c in pool]) - est[:3, 3], axis=1)
+                    j = int(np.argmin(d))
+                    nearest_candidate = float(np.linalg.norm(scans[int(ranked[0])].pose[:3, 3] - est[:3, 3]))
+                    if d[j] <= NEAR_POSE_RADIUS_M and d[j] < nearest_candidate and pool[j] not in ranked:
+                        ranked = np.concatenate([[pool[j]], ranked])
+                        tail = tail[tail != pool[j]]
         near.append(np.concatenate([ranked, tail]))
         bar.update(1)
     bar.close()
     return Reranked(out, top1, pose_error, near)
+
+
+def matched_inliers() -> int:
+    """The fewest inliers at which the service's default calibration answers "matched"."""
+    from index.verification import DEFAULT_CALIBRATION, confidence_of
+
+    return next(n for n in range(1, 10_000)
+                if confidence_of(n, 0.0, DEFAULT_CALIBRATION) >= DEFAULT_CALIBRATION["threshold"])
 
 
 def order_near_pose(positions: np.ndarray, position: np.ndarray) -> np.ndarray:

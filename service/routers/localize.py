@@ -87,12 +87,12 @@ def _localization(matches: list[Match], verified: Verified | None, scan: Prepare
 
 
 async def _checked(rt: Any, index: Any, scan: PreparedScan, matches: list[Match], verify: bool,
-                   verify_k: int, top_k: int) -> tuple[list[Match], Verified | None]:
+                   verify_k: int, top_k: int, descriptor: np.ndarray) -> tuple[list[Match], Verified | None]:
     """The matches cut to ``top_k``, and their verification where asked and possible."""
     if not verify:
         return matches[:top_k], None
     verified = await rt.run(verify_matches, index, scan.raw, matches, verify_k,
-                            rt.settings.verify_threads)
+                            rt.settings.verify_threads, descriptor)
     return matches, Verified(**{**verified.__dict__, "matches": verified.matches[:top_k]})
 
 
@@ -113,7 +113,8 @@ async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encod
     [matches], search_ms = await rt.run(search, index, batch.descriptors,
                                         max(top_k, verify_k) if verify else top_k)
     metrics.search.observe(search_ms / 1e3)
-    matches, verified = await _checked(rt, index, scan, matches, verify, verify_k, top_k)
+    matches, verified = await _checked(rt, index, scan, matches, verify, verify_k, top_k,
+                                       batch.descriptors[0])
     return _localization(matches, verified, scan, batch, search_ms,
                          (time.perf_counter() - t0) * 1e3, index, encoder)
 
@@ -143,8 +144,8 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
     rows, search_ms = await rt.run(search, index, batch.descriptors,
                                    max(top_k, verify_k) if verify else top_k)
     metrics.search.observe(search_ms / 1e3)
-    checked = await asyncio.gather(*(_checked(rt, index, p, m, verify, verify_k, top_k)
-                                     for m, p in zip(rows, prepared, strict=True)))
+    checked = await asyncio.gather(*(_checked(rt, index, p, m, verify, verify_k, top_k, d)
+                                     for m, p, d in zip(rows, prepared, batch.descriptors, strict=True)))
     total = (time.perf_counter() - t0) * 1e3
     results = [_localization(m, v, p, batch, search_ms, total, index, encoder)
                for (m, v), p in zip(checked, prepared, strict=True)]

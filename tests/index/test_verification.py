@@ -105,6 +105,26 @@ def test_the_entry_nearest_the_verified_pose_comes_first(inliers):
     assert [c.id for c in verdict.candidates] == ([1, 0, 2] if inliers >= 5 else [0, 1, 2])
 
 
+def test_a_trusted_pose_brings_the_maps_entry_nearest_it_first(kitti_even):
+    """Frame 5 queried with candidates 0, 8 and 2 only: its pose, verified through one of them,
+    lies nearest entry 4 or 6, which the map holds and the search did not propose; that entry is
+    registered and answered first (rank_before -1). Without the map's poses nearby nothing is added."""
+    idx_dir, items = kitti_even
+    points = read_scan(items[5].path, "kitti")[:, :3]
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        verdict = verify(mi, points, [0, 8, 2])
+        truth = record_pose(read_map_record(items[5]))
+        assert verdict.status in ("matched", "ambiguous")
+        first = verdict.candidates[0]
+        assert first.id in (4, 6) and first.rank_before == -1 and first.inliers > 10
+        assert {c.id for c in verdict.candidates} == {0, 8, 2, first.id}
+        metres, degrees = _pose_error(verdict.best.pose, truth)
+        assert metres < 0.2 and degrees < 1.0
+        near = mi.within(verdict.best.pose[:3, 3], 10.0)
+        assert near[0][1].id == first.id and [d for d, _ in near] == sorted(d for d, _ in near)
+        assert mi.within((1e6, 1e6, 0.0), 10.0) == []
+
+
 def read_map_record(item):
     from index.build import _record
 

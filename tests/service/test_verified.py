@@ -96,9 +96,13 @@ def test_verify_k_limits_the_checked_candidates(kitti_client):
     body = client.post("/localize", params={"format": "kitti", "verify_k": 2, "top_k": 5},
                        content=data, headers=OCTET).json()
     checked = [m for m in body["matches"] if m["check"] is not None]
-    assert len(checked) == 2 and body["matches"][:2] == checked  # verified first, the rest after
-    assert len(body["matches"]) == 5
-    assert sorted(m["check"]["rank_before"] for m in checked) == [1, 2]
+    assert body["matches"][:len(checked)] == checked  # verified first, the rest after
+    assert len(body["matches"]) == 5 and len({m["id"] for m in body["matches"]}) == 5
+    ranks = sorted(m["check"]["rank_before"] for m in checked)
+    # the top 2, and where the map's entry nearest the trusted pose ranked lower, that one too
+    assert ranks[:2] == [1, 2] and len(checked) in (2, 3)
+    if len(checked) == 3:
+        assert checked[0]["check"]["rank_before"] == ranks[2] > 2 and body["answer"]["status"] != "unknown"
 
 
 @pytest.mark.parametrize("value", ["0", "51", "many"])
@@ -129,3 +133,47 @@ def test_a_scan_from_another_place_is_answered_unknown(kitti_client):
     answer = r.json()["answer"]
     assert answer["status"] == "unknown" and answer["pose"] is None
     assert answer["confidence"] < 0.9
+
+
+def test_the_entry_at_the_verified_pose_joins_the_matches_scored_by_the_descriptor(tmp_path):
+    """The search's list lacks the entries next to the query (frames 4 and 6 of KITTI 00); the
+    pose verified through frame 2 or 8 finds one in the map, which is answered first with the
+    query's descriptor score as the index holds it and a check with rank_before 0."""
+    if not KITTI_00.is_dir():
+        pytest.skip(f"real KITTI scans not found at {KITTI_00} (the project's ../shared/data)")
+    from index.build import build_index, remove_from_index
+    from index.sources import read_map
+    from index.store import MapIndex
+    from model.preprocess import prepare
+    from service.answers import answer_of, verify_matches
+    from service.routers.localize import search
+    from tests.index.helpers import HistogramEncoder
+
+    enc = HistogramEncoder()
+    out = tmp_path / "idx"
+    build_index(KITTI_00, out, enc, progress=False, workers=0)
+    remove_from_index(out, [1, 3, 5, 7, 9])
+    raw = read_scan(read_map(KITTI_00)[1][5].path, "kitti")
+    with MapIndex.open(out, expected_spec=None) as mi:
+        desc = enc.encode(prepare(raw[:, :3], mi.prepare_config)[None])[0]
+        [found], _ = search(mi, desc[None], 5)
+        head = [m for m in found if m.id in (0, 2, 8)]
+        verified = verify_matches(mi, raw, head, 3, 1, desc)
+        plain = verify_matches(mi, raw, head, 3, 1)  # no descriptor: nothing it cannot score
+        stored = {m.id: m.score for m in found}
+    first = verified.matches[0]
+    assert first.id in (4, 6) and first.check.rank_before == 0 and first.rank == 1
+    assert first.score == pytest.approx(float(desc @ mi_descriptor(out, first.id)), abs=1e-5)
+    if first.id in stored:
+        assert first.score == pytest.approx(stored[first.id], abs=1e-5)
+    assert [m.rank for m in verified.matches] == list(range(1, len(verified.matches) + 1))
+    assert answer_of(verified.matches, verified).submap_id == first.id and verified.status != "unknown"
+    assert {m.id for m in plain.matches} == {0, 2, 8}
+
+
+def mi_descriptor(index_dir, submap_id):
+    """The descriptor an index stores for an entry (exact for the flat kind)."""
+    from index.store import MapIndex
+
+    with MapIndex.open(index_dir, expected_spec=None) as mi:
+        return mi.faiss_index.reconstruct(int(submap_id))

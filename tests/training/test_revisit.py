@@ -262,6 +262,33 @@ def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_fi
         rerank_by_registration(scans, setting, found, k=0)
 
 
+def test_a_trusted_pose_brings_the_pool_scan_nearest_it_first(toy):
+    """The only candidate near the query lies 4 m on; it registers, and the pool's scans 0-1 m from
+    the verified pose (not among the candidates) take the top; a list without a pool keeps it."""
+    from training.revisit_rerank import rerank_by_registration
+
+    scans = load_scans(toy)
+    runs = np.array([s.run for s in scans])
+    q = int(np.flatnonzero(runs == "run01")[2])
+    pos = np.array([s.position for s in scans])
+    d = np.linalg.norm(pos - pos[q], axis=1)
+    run00 = np.flatnonzero(runs == "run00")
+    ahead = int(run00[np.argmin(np.abs(d[run00] - 4.0))])
+    far = [int(i) for i in np.argsort(-d)[:2]]
+    found = [np.zeros(0, np.int64)] * len(scans)
+    found[q] = np.array([far[0], ahead, far[1]])
+    pools = [np.zeros(0, np.int64)] * len(scans)
+    pools[q] = run00
+    setting = RotationSetting.parse("none")
+    with_pool = rerank_by_registration(scans, setting, found, k=3, pools=pools)
+    assert with_pool.localised()[q]
+    first = int(with_pool.found_near[q][0])
+    assert first in run00 and d[first] < 1.5 and first not in found[q]
+    assert sorted(with_pool.found_near[q].tolist()) == sorted([first, *found[q].tolist()])
+    without = rerank_by_registration(scans, setting, found, k=3)
+    assert int(without.found_near[q][0]) == ahead
+
+
 def test_order_near_pose_sorts_by_distance_and_keeps_ties_in_score_order():
     from training.revisit_rerank import order_near_pose
 
