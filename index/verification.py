@@ -32,7 +32,7 @@ from registration import prepare as prepare_registration
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py). Calibrate a
 # map to replace it by its own fit.
-# A trusted pose looks up the map's entries this close (metres) for one nearer than the candidates.
+# The verified pose looks up the map's entries this close (metres) for one nearer than the candidates.
 NEAR_POSE_RADIUS_M = 10.0
 
 DEFAULT_CALIBRATION: dict[str, Any] = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
@@ -142,8 +142,8 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
                 for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True)]
     by_id = {r.id: r for r in records if r is not None}
     verdict = rescore(verified, by_id, cal)
-    extra = _entry_at_pose(map_index, verdict, by_id)
-    if extra is not None:  # the map holds an entry nearer the trusted pose than any candidate
+    extra = _entry_at_pose(map_index, verdict, by_id, cfg.fine_min_inliers)
+    if extra is not None:  # the map holds an entry nearer the verified pose than any candidate
         stored = map_index.cloud(extra.id)
         [r] = verify_candidates(query, [RegCloud.from_compact(stored.arrays)], cfg)
         by_id[extra.id] = extra
@@ -165,16 +165,20 @@ def _verified(rank: int, cid: int, stored, r, rec: SubmapRecord | None) -> Verif
         offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan)
 
 
-def _entry_at_pose(map_index, verdict: Verdict, records_by_id: dict[int, SubmapRecord]) -> SubmapRecord | None:
-    """The map's entry nearest a trusted verified pose, where it is none of the candidates and
-    nearer than all of them (within :data:`NEAR_POSE_RADIUS_M`, with a stored cloud).
+def _entry_at_pose(map_index, verdict: Verdict, records_by_id: dict[int, SubmapRecord],
+                   min_inliers: int) -> SubmapRecord | None:
+    """The map's entry nearest the best registration's pose, where that registration was refined
+    (``min_inliers``), the entry is none of the candidates and nearer than all of them (within
+    :data:`NEAR_POSE_RADIUS_M`, with a stored cloud).
 
     The descriptor may rank the entry the query stands at below ``k`` (measured: the demo's
     opposite-direction scans at descriptor ranks 21 and 22, their poses verified through an
-    entry 7 m on); once the pose is trusted the map's own poses say which entry that is.
+    entry 7 m on); the map's own poses say which entry that is. Whatever the status, as the
+    order of the list (:func:`rescore`): on two calibration towns every query the right entry
+    missed at rank 1 had answered ``unknown``, a third of them with a right pose.
     """
     best = verdict.best
-    if verdict.status not in ("matched", "ambiguous") or best is None or best.pose is None:
+    if best is None or best.pose is None or best.inliers < min_inliers:
         return None
     near = map_index.within(best.pose[:3, 3], NEAR_POSE_RADIUS_M)
     if not near:

@@ -44,7 +44,7 @@ def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: 
                    threads: int = 1, descriptor: np.ndarray | None = None) -> Verified:
     """Register the query against its top ``verify_k`` matches and re-rank them (CPU work).
 
-    ``descriptor`` (the query's) scores an entry that verification adds at the trusted pose, one
+    ``descriptor`` (the query's) scores an entry that verification adds at the verified pose, one
     the search did not return (:func:`index.verification.verify`); without it such an entry is
     left out of the matches.
     """

@@ -3,6 +3,7 @@
     rpr-data synth --size small --seed 21 --kind classic --sensor hdl64e --scan-spacing 1.5 --runs 6 \
         --out data/calib-small21
     python -m training.calibration_eval --out eval/calibration-small21
+    python -m training.calibration_eval --pool eval/calibration-small21 eval/calibration-small31 --out eval/pooled
 
 What it does:
 
@@ -57,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="build the map's index here and keep it; an index already there (of the same data and "
                         "map runs) is reused and recalibrated (default: built in a temporary folder)")
     p.add_argument("--progress", action="store_true", help="progress bars")
+    p.add_argument("--pool", type=Path, nargs="+", default=None, metavar="FOLDER",
+                   help="instead of running: pool the calibration.json of earlier runs' --out folders (towns of "
+                        "other seeds) into one precision claim with its lower bound (training/calibration_pool.py)")
     return p
 
 
@@ -64,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the evaluation; returns the exit status."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.pool:
+        return _pool(args.pool, args.out, args.settings.split(",")[0])
     from datasets.layout import read_dataset_json
     from model.encoder import Encoder, default_workers
     from model.errors import RprError, exit_code
@@ -97,6 +103,22 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "calibration.json").write_text(json.dumps(out, indent=1, sort_keys=True, default=float) + "\n")
     text = verified_eval.markdown(out)
     (args.out / "calibration.md").write_text(text)
+    print(text)
+    return 0
+
+
+def _pool(folders: list[Path], out: Path, setting: str) -> int:
+    from training import calibration_pool
+
+    try:
+        pooled = calibration_pool.pool(folders, setting)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        print(f"calibration_eval: error: {exc}", file=sys.stderr)
+        return 4
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "pooled.json").write_text(json.dumps(pooled, indent=1, sort_keys=True) + "\n")
+    text = calibration_pool.markdown(pooled)
+    (out / "pooled.md").write_text(text)
     print(text)
     return 0
 

@@ -11,10 +11,9 @@ A second order, ``found_near``, is what a robot wants on top once the pose is ve
 candidates sorted by the distance of their stored position from the query's position that the
 best registration gives (:func:`order_near_pose`), as the service lists its matches. It is
 used where that registration was refined (at least ``fine_min_inliers`` global inliers);
-elsewhere the inlier order stands. Where the pose is trusted (the default calibration's
-"matched", :func:`matched_inliers`) and the query's own candidate pool (``pools``) holds a scan
-nearer that pose than every candidate (within ``NEAR_POSE_RADIUS_M``), that scan comes first, as
-the service adds the map's entry at a trusted pose. The pose answered is the best
+elsewhere the inlier order stands. Where the query's own candidate pool (``pools``) holds a
+scan nearer that pose than every candidate (within ``NEAR_POSE_RADIUS_M``), that scan comes
+first, as the service adds the map's entry nearest the pose. The pose answered is the best
 registration's either way.
 
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
@@ -48,7 +47,7 @@ class Reranked(NamedTuple):
     found: list[np.ndarray]  # candidate indices, the top k re-ordered
     top1_distance: np.ndarray  # (n,) minus the top-1's inliers; NaN without an answer
     pose_error: np.ndarray  # (n, 2) metres and degrees of the top-1's pose; NaN without one
-    found_near: list[np.ndarray]  # the top k by distance from the trusted verified pose
+    found_near: list[np.ndarray]  # the top k by distance from the verified pose (and the pool's nearest)
 
     def localised(self) -> np.ndarray:
         """(n,) bool: the top-1's pose within LOCALISED_M and LOCALISED_DEG of the truth."""
@@ -72,7 +71,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         trusted_inliers: the best registration's inliers from which its pose orders
             ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
         pools: per query, every scan it may be answered with (the protocol's candidates): where
-            given, a trusted pose may bring the pool's scan nearest it to the top.
+            given, the pool's scan nearest the pose may come to the top.
 
     Returns:
         A :class:`Reranked`.
@@ -93,7 +92,6 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
     cfg = config or RegistrationConfig()
     if trusted_inliers is None:
         trusted_inliers = cfg.fine_min_inliers
-    lookup_inliers = matched_inliers()
     from index.verification import NEAR_POSE_RADIUS_M
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
     clouds: dict[int, object] = {}
@@ -149,7 +147,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             if inliers[order[0]] >= trusted_inliers:
                 positions = np.array([scans[int(c)].pose[:3, 3] for c in ranked])
                 ranked = ranked[order_near_pose(positions, est[:3, 3])]
-                if pools is not None and inliers[order[0]] >= lookup_inliers and len(pools[i]):
+                if pools is not None and len(pools[i]):
                     pool = np.asarray(pools[i])
                     d = np.linalg.norm(np.array([scans[int(c)].pose[:3, 3] for c in pool]) - est[:3, 3], axis=1)
                     j = int(np.argmin(d))
@@ -161,14 +159,6 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         bar.update(1)
     bar.close()
     return Reranked(out, top1, pose_error, near)
-
-
-def matched_inliers() -> int:
-    """The fewest inliers at which the service's default calibration answers "matched"."""
-    from index.verification import DEFAULT_CALIBRATION, confidence_of
-
-    return next(n for n in range(1, 10_000)
-                if confidence_of(n, 0.0, DEFAULT_CALIBRATION) >= DEFAULT_CALIBRATION["threshold"])
 
 
 def order_near_pose(positions: np.ndarray, position: np.ndarray) -> np.ndarray:

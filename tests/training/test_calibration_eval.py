@@ -39,3 +39,65 @@ def test_a_missing_town_names_the_command_that_makes_it(tmp_path, capsys):
 
     assert main(["--data", str(tmp_path / "absent"), "--out", str(tmp_path / "out")]) == 4
     assert "rpr-data synth --size small --seed 21" in capsys.readouterr().err
+
+
+def _records(mapped_right, mapped_wrong, mapped_unknown, unmapped_unknown, unmapped_matched):
+    q = []
+    for _ in range(mapped_right):
+        q.append({"mapped": True, "unmapped": False, "status": "matched", "matched_right": True,
+                  "right_after": True, "right_before_25": True})
+    for _ in range(mapped_wrong):
+        q.append({"mapped": True, "unmapped": False, "status": "matched", "matched_right": False,
+                  "right_after": False, "right_before_25": True})
+    for _ in range(mapped_unknown):
+        q.append({"mapped": True, "unmapped": False, "status": "unknown", "matched_right": False,
+                  "right_after": False, "right_before_25": False})
+    q += [{"mapped": False, "unmapped": True, "status": "unknown", "matched_right": False,
+           "right_after": False, "right_before_25": False}] * unmapped_unknown
+    q += [{"mapped": False, "unmapped": True, "status": "matched", "matched_right": False,
+           "right_after": False, "right_before_25": False}] * unmapped_matched
+    return q
+
+
+def _write(folder, name, records):
+    import json
+
+    folder.mkdir(parents=True)
+    (folder / "calibration.json").write_text(json.dumps({"datasets": {name: {"queries": {"none": records}}}}))
+
+
+def test_the_precision_bound_is_clopper_pearson():
+    from scipy.stats import beta
+
+    from training.calibration_pool import precision_lower_bound
+
+    assert precision_lower_bound(299, 299) == pytest.approx(0.05 ** (1 / 299)) and precision_lower_bound(299, 299) > 0.99
+    assert precision_lower_bound(298, 298) < 0.99  # one answer short of proving 99%
+    assert precision_lower_bound(95, 100) == pytest.approx(beta.ppf(0.05, 95, 6))
+    assert precision_lower_bound(0, 5) == 0.0 and precision_lower_bound(0, 0) is None
+    with pytest.raises(ValueError, match="right must lie"):
+        precision_lower_bound(6, 5)
+
+
+def test_pooling_adds_towns_up_and_a_wrong_answer_counts(tmp_path, capsys):
+    from training.calibration_eval import main
+
+    _write(tmp_path / "a", "town a", _records(100, 0, 20, 50, 0))
+    _write(tmp_path / "b", "town b", _records(199, 1, 10, 40, 1))
+    assert main(["--pool", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "p")]) == 0
+    import json
+
+    pooled = json.loads((tmp_path / "p" / "pooled.json").read_text())
+    total = pooled["pooled"]
+    # the unmapped query answered matched is a wrong matched answer too
+    assert (total["matched"], total["matched_right"], total["mapped"], total["unmapped"]) == (301, 299, 330, 91)
+    assert total["precision"] == pytest.approx(299 / 301) and total["unknown_rate"] == pytest.approx(90 / 91)
+    assert pooled["towns"]["a: town a"]["precision_lower_bound"] == pytest.approx(0.05 ** (1 / 100))
+    assert "| **pooled** | 330 | 91 | 301 | 299 |" in capsys.readouterr().out
+
+
+def test_pooling_a_folder_without_results_is_an_error(tmp_path, capsys):
+    from training.calibration_eval import main
+
+    assert main(["--pool", str(tmp_path / "none"), "--out", str(tmp_path / "p")]) == 4
+    assert "calibration.json: missing" in capsys.readouterr().err
