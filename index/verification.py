@@ -202,7 +202,30 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     (those the fine step refines), the list is ordered nearest that pose first, whatever the
     status: the order is the best estimate of where the query is, and the status says how far
     to trust it (``pose`` is answered only when trusted).
+
+    An entry added at the pose (``rank_before`` -1) is listed with its confidence among the
+    others, but the status, confidence and pose are judged on the search's candidates alone: an
+    entry picked for lying at the pose agrees with that pose by construction and would vouch for
+    it (measured: judged with it, 2 wrong ``matched`` answers in 470 on two calibration towns).
     """
+    searched = [v for v in candidates if v.rank_before >= 0]
+    out = _scored(searched, records_by_id, calibration)
+    # re-ranked by confidence (the model weighs inliers with the other evidence), then inliers;
+    # under the default one-feature (inlier) calibration the order is as it was before the model
+    out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
+    status, best_conf = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
+    best = out[0] if out else None
+    if len(searched) < len(candidates):
+        conf = {v.id: v.confidence for v in _scored(candidates, records_by_id, calibration)}
+        out += [replace(v, confidence=conf[v.id]) for v in candidates if v.rank_before < 0]
+    if best is not None and best.pose is not None and best.inliers >= near_min_inliers:
+        out = nearest_first(out, records_by_id, best.pose[:3, 3])
+    return Verdict(status, best_conf, out, 0.0, best)
+
+
+def _scored(candidates: list[VerifiedCandidate], records_by_id: dict[int, SubmapRecord],
+            calibration: dict) -> list[VerifiedCandidate]:
+    """The candidates with their confidences under ``calibration`` (features among one another)."""
     scored = []
     for v in candidates:
         rec = records_by_id.get(v.id)
@@ -211,15 +234,7 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
                              position=(rec.x, rec.y, rec.z) if rec is not None else (math.nan,) * 3))
     conf = confidence(candidate_features(scored), calibration, inliers=[s.inliers for s in scored],
                       fitness=[s.fitness for s in scored]) if scored else np.zeros(0)
-    out = [replace(v, confidence=float(c)) for v, c in zip(candidates, conf, strict=True)]
-    # re-ranked by confidence (the model weighs inliers with the other evidence), then inliers;
-    # under the default one-feature (inlier) calibration the order is as it was before the model
-    out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
-    status, conf = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
-    best = out[0] if out else None
-    if best is not None and best.pose is not None and best.inliers >= near_min_inliers:
-        out = nearest_first(out, records_by_id, best.pose[:3, 3])
-    return Verdict(status, conf, out, 0.0, best)
+    return [replace(v, confidence=float(c)) for v, c in zip(candidates, conf, strict=True)]
 
 
 def nearest_first(candidates: list[VerifiedCandidate], records_by_id: dict[int, SubmapRecord],

@@ -218,8 +218,9 @@ def test_calibrate_writes_a_calibration_verify_applies(livox_index, tmp_path, me
     assert [c.id for c in again.candidates] == [c.id for c in verdict.candidates]
     assert (again.status, again.confidence) == (verdict.status, pytest.approx(verdict.confidence))
     confs = [c.confidence for c in verdict.candidates]
-    assert verdict.best.confidence == max(confs) and all(0 <= c <= 1 for c in confs)
-    plain_confs = [c.confidence for c in plain.candidates]  # by score, not nearest the pose first
+    searched = [c.confidence for c in verdict.candidates if c.rank_before >= 0]  # -1: added at the pose
+    assert verdict.best.confidence == max(searched) and all(0 <= c <= 1 for c in confs)
+    plain_confs = [c.confidence for c in plain.candidates if c.rank_before >= 0]  # by score, not by the pose
     assert plain_confs == sorted(plain_confs, reverse=True) and plain.best.id == verdict.best.id
     if method == "inliers":
         assert confs == pytest.approx([confidence_of(c.inliers, c.fitness, cal) for c in verdict.candidates])

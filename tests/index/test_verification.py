@@ -125,6 +125,24 @@ def test_a_trusted_pose_brings_the_maps_entry_nearest_it_first(kitti_even):
         assert mi.within((1e6, 1e6, 0.0), 10.0) == []
 
 
+def test_an_entry_added_at_the_pose_is_listed_but_does_not_vouch_for_it():
+    """Entry 0 (the search's best, 8 inliers: unknown) puts the query at x = 7; entry 5, added
+    there, registers with 60 inliers. It is listed first, with its own confidence, but the status,
+    confidence and pose stay entry 0's: picked for agreeing with the pose, it cannot confirm it."""
+    from dataclasses import replace
+
+    from index.verification import DEFAULT_CALIBRATION, rescore
+
+    records = {0: _record(0, 0.0), 1: _record(1, 30.0), 5: _record(5, 7.2)}
+    searched = [_candidate(0, 8, 7.0), _candidate(1, 2, 7.0)]
+    added = replace(_candidate(5, 60, 7.0), rank_before=-1)
+    alone = rescore(searched, records, DEFAULT_CALIBRATION)
+    verdict = rescore([*searched, added], records, DEFAULT_CALIBRATION)
+    assert (verdict.status, verdict.confidence, verdict.best.id) == (alone.status, alone.confidence, 0)
+    assert verdict.status == "unknown" and [c.id for c in verdict.candidates] == [5, 0, 1]
+    assert verdict.candidates[0].confidence > 0.9  # its own check is scored as any candidate's
+
+
 def read_map_record(item):
     from index.build import _record
 
