@@ -11,6 +11,7 @@ import logging
 import threading
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import faiss
 import numpy as np
@@ -198,9 +199,11 @@ class MapIndex:
             except RuntimeError:  # unknown id, or an IVF index without a direct map
                 missing.append(i)
         if missing and self.kind == "ivf" and self.faiss_index.ntotal:
-            inner = faiss.downcast_index(self.faiss_index.index)
-            params = faiss.SearchParametersIVF(sel=faiss.IDSelectorBatch(np.asarray(missing, np.int64)),
-                                               nprobe=inner.nlist)  # every list: the ids may lie anywhere
+            wrapped: Any = self.faiss_index  # an IndexIDMap2 around the IVF index (the stubs lack .index)
+            params: Any = faiss.SearchParametersIVF()
+            params.sel = faiss.IDSelectorBatch(np.asarray(missing, np.int64))
+            inner: Any = faiss.downcast_index(wrapped.index)
+            params.nprobe = inner.nlist  # every list: the ids may lie anywhere
             sc, found = self.faiss_index.search(q[None], len(missing), params=params)
             out.update((int(i), float(v)) for v, i in zip(sc[0], found[0], strict=True) if i >= 0)
         return out

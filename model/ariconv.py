@@ -17,6 +17,15 @@ exist: ``mean k_hat = W mean h + b`` and the contraction regroups as
 :meth:`ARIConv.forward_reference` materialises the (B, Ns, K, C_in, C_out) kernels as the paper
 does and exists so that tests prove the two equal.
 
+Training uses :meth:`ARIConv.forward_indexed` (and :meth:`ARIConv.forward_train` for the stem):
+the same function, computed so that its backward pass is cheap on a CPU. A profile of a batch-8
+training step showed a quarter of it copying and zero-filling tensors that autograd made for
+views, in-place ReLUs on 4-D views and the (B, Ns, K, C) neighbour features; the fast path
+gathers the neighbours inside one contraction it is given (the compiled
+``training.gather_contract.gather_contract``: this package stays torch-only), never
+materialises those features or their gradient, and folds the bias term into the same
+contraction.
+
 ``fc`` is a bottleneck (C_in*C_out -> r -> C_in*C_out, as in squeeze-and-excitation): a single
 square layer would hold (C_in*C_out)^2 = 16.7 M weights for 64 x 64 kernels, 15 times the
 paper's whole model.
@@ -24,8 +33,13 @@ paper's whole model.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
+
+# (z, values, index) -> (g, h_sum): see ARIConv.forward_indexed
+GatherContraction = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
 class ARIConv(nn.Module):
@@ -105,6 +119,73 @@ class ARIConv(nn.Module):
         conv = torch.bmm(g, w_eff.reshape(b, self.hidden * c_in, self.out_channels))
         conv = conv + torch.bmm(features.sum(dim=2), a * self.kernel_bias)
         return self._post(conv)
+
+    # ------------------------------------------------------------------ training fast path
+
+    def _kernels_h(self, rifs: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
+        """``self.kernel_mlp(rifs)`` on 2-D tensors, equal up to rounding (without its last ReLU
+        when ``last_relu`` is False: the gather-contraction applies it).
+
+        On 2-D tensors that addmm writes afresh, the in-place ReLUs cost no copy-on-write of a
+        4-D view in backward (the CopySlices nodes took ~25% of a step). The weights go in as
+        contiguous (in, out) matrices so that addmm computes their gradients as
+        ``input^T @ grad``, 7x faster for the 11-wide RIFs than the ``grad^T @ input`` that a
+        transposed view gets (46 -> 7 ms for 262k rows, measured).
+        """
+        first, second = self.kernel_mlp[0], self.kernel_mlp[2]
+        r = rifs.reshape(-1, rifs.shape[-1])
+        h1 = torch.addmm(first.bias, r, first.weight.t().contiguous()).relu_()
+        h = torch.addmm(second.bias, h1, second.weight.t().contiguous())
+        return (h.relu_() if last_relu else h).view(*rifs.shape[:-1], self.hidden)
+
+    def _attention_of_mean(self, mean_h: torch.Tensor) -> torch.Tensor:
+        """(B, C_in, C_out) attention from mean h (B, H), as :meth:`_attention`."""
+        b = mean_h.shape[0]
+        if self.attention is None:
+            return mean_h.new_ones(b, self.in_channels, self.out_channels)
+        mean_k = torch.einsum("ioh,bh->bio", self.kernel_weight, mean_h) + self.kernel_bias
+        return torch.sigmoid(self.attention(mean_k.reshape(b, -1))).reshape_as(mean_k)
+
+    def _conv_augmented(self, g: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """conv from g (B, Ns, H + 1, C_in), whose last row is sum_k f: the bias term rides
+        along as one more block of the effective weight, so it is one bmm."""
+        b, n = g.shape[:2]
+        w_eff = (a.unsqueeze(-1) * self.kernel_weight).permute(0, 3, 1, 2).reshape(
+            b, self.hidden * self.in_channels, self.out_channels)
+        w_aug = torch.cat([w_eff, a * self.kernel_bias], dim=1)
+        return torch.bmm(g.reshape(b, n, (self.hidden + 1) * self.in_channels), w_aug)
+
+    def forward_indexed(self, rifs: torch.Tensor, values: torch.Tensor, index: torch.Tensor,
+                        contract: GatherContraction) -> torch.Tensor:
+        """``forward(rifs, gather_neighbours(values, index))`` with a cheap backward (training, CPU).
+
+        Args:
+            rifs: (B, Ns, K, F) rotation-invariant features of each neighbourhood.
+            values: (B, M, C_in) features of the points that ``index`` picks from.
+            index: (B, Ns, K) int64 indices into ``values`` of each seed's neighbours.
+            contract: ``(z, values, index) -> (g, h_sum)`` with ``h = relu(z)``:
+                ``g[b, n, :H] = sum_k h[b, n, k]^T values[b, index[b, n, k]]``, ``g[b, n, H] =
+                sum_k values[b, index[b, n, k]]``, ``h_sum[b] = sum_{n,k} h[b, n, k]``, with its
+                gradients (``training.gather_contract.gather_contract``).
+
+        Returns:
+            (B, Ns, post_channels), equal to :meth:`forward` on the gathered features within
+            float rounding, gradients included (tests/model/test_train_fast_path.py).
+        """
+        z = self._kernels_h(rifs, last_relu=False)
+        g, h_sum = contract(z, values, index)
+        a = self._attention_of_mean(h_sum / (index.shape[1] * index.shape[2]))
+        return self._post(self._conv_augmented(g, a))
+
+    def forward_train(self, rifs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` with the training path's cheaper backward, for features that are
+        already per neighbourhood (the stem, whose input features are the RIFs themselves)."""
+        b, n, k, c_in = features.shape
+        h = self._kernels_h(rifs)
+        a = self._attention_of_mean(h.mean(dim=(1, 2)))
+        f = features.reshape(b * n, k, c_in)
+        g = torch.cat([torch.matmul(h.reshape(b * n, k, -1).transpose(1, 2), f), f.sum(dim=1, keepdim=True)], dim=1)
+        return self._post(self._conv_augmented(g.reshape(b, n, self.hidden + 1, c_in), a))
 
     def forward_reference(self, rifs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """The paper's form: materialise every kernel, attend, contract with einsum (tests only)."""

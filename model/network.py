@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.ariconv import ARIConv
+from model.ariconv import ARIConv, GatherContraction
 from model.errors import ConfigError
 from model.features import FAMILY_SIZES, feature_count, rotation_invariant_features
 from model.geometry import Neighbourhoods, neighbourhoods
@@ -134,7 +134,16 @@ class GeometryBatch:
 
 
 class RPRNet(nn.Module):
-    """The RPR-Net encoder: a prepared cloud (and its neighbourhoods) in, a unit descriptor out."""
+    """The RPR-Net encoder: a prepared cloud (and its neighbourhoods) in, a unit descriptor out.
+
+    Given a ``gather_contract`` (the trainer sets ``training.gather_contract.gather_contract``),
+    with gradients enabled on the CPU the blocks run :meth:`ARIConv.forward_indexed`, which
+    computes the same function with a backward pass about twice as cheap; without gradients
+    (inference, validation), or without one (None, the default), they run
+    :meth:`ARIConv.forward`, unchanged.
+    """
+
+    gather_contract: GatherContraction | None = None
 
     def __init__(self, config: NetworkConfig | None = None):
         super().__init__()
@@ -183,19 +192,27 @@ class RPRNet(nn.Module):
         rif_seeds = rotation_invariant_features(seeds_xyz, gather_neighbours(seeds_xyz, geometry.to_seeds),
                                                 self.config.families)
         clock("features")
+        contract = self.gather_contract
+        if contract is not None and not reference and torch.is_grad_enabled() and pts.device.type == "cpu":
+            def conv(layer: ARIConv, rifs: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
+                # same function, cheaper backward (ARIConv.forward_indexed)
+                return layer.forward_indexed(rifs, inp, geometry.to_seeds, contract)
 
-        def conv(layer: ARIConv, rifs: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-            return layer.forward_reference(rifs, feats) if reference else layer(rifs, feats)
+            x0 = self.stem.forward_train(rif_cloud, rif_cloud)
+        else:
+            def conv(layer: ARIConv, rifs: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
+                feats = gather_neighbours(inp, geometry.to_seeds)
+                return layer.forward_reference(rifs, feats) if reference else layer(rifs, feats)
 
-        x0 = conv(self.stem, rif_cloud, rif_cloud)
+            x0 = (self.stem.forward_reference if reference else self.stem)(rif_cloud, rif_cloud)
         clock("stem")
         outputs = [x0]
         for j, block in enumerate(self.blocks):
             inp = torch.stack(outputs).sum(0) if self.config.dense else outputs[-1]
-            outputs.append(conv(block, rif_seeds, gather_neighbours(inp, geometry.to_seeds)))
+            outputs.append(conv(block, rif_seeds, inp))
             clock(f"block{j + 1}")
         last = self.transition(torch.cat(outputs[1:], dim=-1)) if self.config.dense else outputs[-1]
-        x = conv(self.head, rif_seeds, gather_neighbours(last, geometry.to_seeds))
+        x = conv(self.head, rif_seeds, last)
         clock("block5")
         out = F.normalize(self.pool(x), dim=-1)
         clock("pooling")

@@ -407,7 +407,11 @@ def validate_scans(model: torch.nn.Module, val_dir: str | Path) -> dict:
 def build_model(cfg: TrainConfig) -> torch.nn.Module:
     """The network ``cfg.model`` names, initialised from torch's current random state."""
     if cfg.model == "rprnet":
-        return RPRNet(cfg.network)
+        from training.gather_contract import gather_contract
+
+        net = RPRNet(cfg.network)
+        net.gather_contract = gather_contract  # the training path's compiled contraction (CPU)
+        return net
     from training.baselines.pointnetvlad import PointNetVLAD
 
     return PointNetVLAD()

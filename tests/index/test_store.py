@@ -273,3 +273,30 @@ def test_verify_checks_recall_for_hnsw_and_skips_it_for_flat(tmp_path, small_map
     hnsw = {n: (ok, d) for n, ok, d in verify_index(tmp_path / "h")}
     assert hnsw["recall"][0] and "hnsw recall@1 1.000" in hnsw["recall"][1]
     assert "recall" not in {n for n, _, _ in verify_index(tmp_path / "f")}  # exact: nothing to measure
+
+
+@pytest.mark.parametrize("kind", ["flat", "hnsw", "ivf", "ivfpq"])
+def test_scores_of_given_ids_are_the_stored_similarities_for_every_kind(kind, tmp_path):
+    """MapIndex.scores answers entries a search did not return (the entry at a verified pose):
+    exact for the float kinds, ivfpq from its float16 re-rank copy; unknown ids are left out."""
+    import faiss
+
+    from index import kinds
+    from index.store import MapIndex
+
+    rng = np.random.default_rng(0)
+    n = 20000 if kind == "ivfpq" else 3000
+    x = rng.normal(size=(n, 256)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    idx, params = kinds.make_index(kind, 256, train=x, count=n)
+    idx.add_with_ids(x, np.arange(n, dtype=np.int64) * 3 + 7)
+    faiss.write_index(idx, str(tmp_path / "i"))
+    mi = MapIndex.__new__(MapIndex)  # only the FAISS part: scores needs nothing else
+    mi.faiss_index = faiss.read_index(str(tmp_path / "i"), kinds.read_flags(kind))
+    mi.manifest = {"kind": kind, "params": params}
+    q = x[5]
+    got = mi.scores(q, [7 + 3 * 5, 7 + 3 * 100, 7 + 3 * (n - 1), 4])
+    want = {22: float(q @ x[5]), 307: float(q @ x[100]), 7 + 3 * (n - 1): float(q @ x[n - 1])}
+    assert set(got) == set(want)
+    for i, v in want.items():
+        assert got[i] == pytest.approx(v, abs=1e-2 if kind == "ivfpq" else 1e-5)
