@@ -40,7 +40,7 @@ class Check(BaseModel):
     """What registering the query against one candidate found."""
 
     rank_before: int = Field(description="1-based rank in the descriptor search, before re-ranking; 0: "
-                             "not returned by the search (the map's entry nearest a trusted pose, "
+                             "not returned by the search (the map's entry nearest the verified pose, "
                              "which verification adds to the verify_k it checks)")
     inliers: int = Field(description="feature correspondences the robust fit kept")
     fitness: float = Field(description="share of the query's points within the fine alignment's reach")

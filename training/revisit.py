@@ -509,7 +509,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
     ``<name>+reg`` whose top ``rerank`` are re-ordered by registration
     (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``),
     and a row ``<name>+pose`` whose top ``rerank`` are ordered by distance from the verified
-    pose, as the service answers (a trusted pose brings the pool's nearest scan to the top).
+    pose, as the service answers (the pool's scan nearest the pose may come to the top).
     """
     rows, failures, timings = [], {}, {}
     for text in settings:
