@@ -108,6 +108,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
 
     out: list[np.ndarray] = []
     near: list[np.ndarray] = []
+    positions = np.array([s.pose[:3, 3] for s in scans])  # once: each query's pool may be every scan
     top1 = np.full(len(found), np.nan)
     pose_error = np.full((len(found), 2), np.nan)
     turn: dict[int, np.ndarray] = {}
@@ -145,13 +146,12 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             est = scans[c].pose @ np.linalg.inv(rotation(c)) @ transforms[order[0]] @ rotation(i)
             pose_error[i] = _pose_error(est, scans[i].pose)
             if inliers[order[0]] >= trusted_inliers:
-                positions = np.array([scans[int(c)].pose[:3, 3] for c in ranked])
-                ranked = ranked[order_near_pose(positions, est[:3, 3])]
+                ranked = ranked[order_near_pose(positions[ranked], est[:3, 3])]
                 if pools is not None and len(pools[i]):
                     pool = np.asarray(pools[i])
-                    d = np.linalg.norm(np.array([scans[int(c)].pose[:3, 3] for c in pool]) - est[:3, 3], axis=1)
+                    d = np.linalg.norm(positions[pool] - est[:3, 3], axis=1)
                     j = int(np.argmin(d))
-                    nearest_candidate = float(np.linalg.norm(scans[int(ranked[0])].pose[:3, 3] - est[:3, 3]))
+                    nearest_candidate = float(np.linalg.norm(positions[ranked[0]] - est[:3, 3]))
                     if d[j] <= NEAR_POSE_RADIUS_M and d[j] < nearest_candidate and pool[j] not in ranked:
                         ranked = np.concatenate([[pool[j]], ranked])
                         tail = tail[tail != pool[j]]
