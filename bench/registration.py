@@ -9,6 +9,7 @@ Prints, for the default configuration (and the fine-alignment variants):
   source unrotated, turned 180 degrees in yaw, and under a random SO(3) rotation;
 - inliers and fitness of the answers, with the default axis-aligned voxel grid and the opt-in
   grid levelled to each scan's ground (``RegistrationConfig.level_min_tilt=0``) side by side;
+- GICP by registration/gicp.py (the default) and by small_gicp (``fine_backend``) side by side;
 - the verification scenario of issue 12: one query's features computed once, then 10 stored
   candidates (read back from their compact arrays) registered onto it, ms per query, with the
   query turned 180 degrees in yaw or by a random SO(3) rotation.
@@ -102,6 +103,8 @@ def main() -> None:
 
     variants = {
         "GICP (default)": RegistrationConfig(),
+        # the GICP this project ran before registration/gicp.py: small_gicp's own covariances
+        "GICP on small_gicp": RegistrationConfig(fine_backend="small_gicp"),
         # the opt-in grid levelled to each cloud's ground, on both sides (RegistrationConfig.level_min_tilt)
         "GICP, levelled grid": RegistrationConfig(level_min_tilt=0.0),
         "PLANE_ICP": RegistrationConfig(fine_method="PLANE_ICP"),
@@ -199,7 +202,9 @@ def main() -> None:
         "all refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=None), 1, "yaw180"),
         "top 3 refined, 1 thread": (dataclasses.replace(cfg, fine_candidates=3), 1, "yaw180"),
         "default (top 1 refined), 1 thread": (cfg, 1, "yaw180"),
+        "default on small_gicp, 1 thread": (variants["GICP on small_gicp"], 1, "yaw180"),
         "default (top 1 refined), 2 threads": (cfg, 2, "yaw180"),
+        "default on small_gicp, 2 threads": (variants["GICP on small_gicp"], 2, "yaw180"),
         "default, 2 threads, SO(3) query": (cfg, 2, "so3"),
         "levelled grid, 2 threads, SO(3) query": (variants["GICP, levelled grid"], 2, "so3"),
         "early exit at 40 inliers, 1 thread": (

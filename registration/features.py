@@ -82,7 +82,8 @@ class RegCloud:
 
         About 42 bytes a descriptor-carrying point and 9 for the others (a KITTI scan at the
         default settings: ~50 KB). Read back with :meth:`from_compact`; the registration result
-        moves by millimetres (tested).
+        moves by millimetres with small_gicp, by 1-2 cm with the default GICP, whose covariances
+        come from the int8 normals (tested).
         """
         pts = np.asarray(self.points, dtype=np.float64)
         if len(pts) and np.abs(pts).max() / _POINT_STEP > 32767:

@@ -19,8 +19,10 @@ import numpy as np
 import small_gicp
 
 from registration.features import RegCloud
+from registration.gicp import gicp, prepare_gicp_target
 
-GICP_NEIGHBOURS = 10  # neighbours of a point's covariance and normal
+GICP_NEIGHBOURS = 10  # neighbours of a point's covariance and normal (small_gicp)
+FINE_BACKENDS = ("rpr", "small_gicp")
 
 
 @dataclass(frozen=True)
@@ -52,9 +54,15 @@ def _gicp_cloud(cloud: RegCloud, k: int) -> tuple[small_gicp.PointCloud, small_g
     return hit
 
 
-def prepare_target(cloud: RegCloud, method: str = "GICP", covariance_k: int = GICP_NEIGHBOURS) -> None:
-    """Build ``cloud``'s small_gicp structures now (before threads share it as a target)."""
-    if method != "none":
+def prepare_target(cloud: RegCloud, method: str = "GICP", covariance_k: int = GICP_NEIGHBOURS,
+                   *, backend: str = "small_gicp", max_correspondence_distance: float = 2.0) -> None:
+    """Build ``cloud``'s search structures for the fine step now (before threads share it as
+    a target): small_gicp's, or the cell grid of the ``"rpr"`` GICP."""
+    if method == "none":
+        return
+    if method == "GICP" and backend == "rpr":
+        prepare_gicp_target(cloud, max_correspondence_distance)
+    else:
         _gicp_cloud(cloud, covariance_k)
 
 
@@ -67,6 +75,7 @@ def fine_align(
     max_correspondence_distance: float = 2.0,
     max_iterations: int = 20,
     covariance_k: int = GICP_NEIGHBOURS,
+    backend: str = "rpr",
 ) -> FineResult:
     """Refine ``init`` (source -> target) by GICP or point-to-plane ICP.
 
@@ -77,11 +86,21 @@ def fine_align(
         max_correspondence_distance: metres; pairs farther apart are ignored, which is also
             what keeps the non-overlapping parts of two scans from pulling the estimate.
         max_iterations: Gauss-Newton iterations at most (it usually converges in 4-8).
-        covariance_k: neighbours for the covariances and normals.
+        covariance_k: neighbours for small_gicp's covariances and normals.
+        backend: GICP by ``"rpr"`` (:func:`registration.gicp.gicp`: the clouds' own normals,
+            compiled, no neighbour search; the default) or by ``"small_gicp"`` (its own
+            k-nearest covariances, the reference). PLANE_ICP always runs on small_gicp.
 
     Returns:
         A :class:`FineResult`.
     """
+    if backend not in FINE_BACKENDS:
+        raise ValueError(f"backend must be one of {FINE_BACKENDS}, got {backend!r}")
+    if method == "GICP" and backend == "rpr":
+        res = gicp(source, target, init, max_correspondence_distance=max_correspondence_distance,
+                   max_iterations=max_iterations)
+        if res is not None:
+            return FineResult(res.transform, res.iterations, res.converged)
     tgt_pc, tgt_tree = _gicp_cloud(target, covariance_k)
     if method == "GICP":
         src_pc, _ = _gicp_cloud(source, covariance_k)

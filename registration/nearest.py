@@ -20,8 +20,9 @@ from registration.features import RegCloud
 _MAX_CELLS = 4_000_000
 
 
-def _grid(cloud: RegCloud, bound: float):
-    """The cloud's cell grid for ``bound`` (cached on it), or None where it would be too big."""
+def grid_for(cloud: RegCloud, bound: float):
+    """The cloud's cell grid for ``bound`` (cached on it): ``(points float64, order, start,
+    origin, cell, dims)`` of :func:`kernels.grid_index`, or None where it would be too big."""
     key = f"grid:{float(bound)!r}"
     if key in cloud._cache:
         return cloud._cache[key]
@@ -50,7 +51,7 @@ def _tree(cloud: RegCloud) -> cKDTree:
 
 def prepare_nearest(cloud: RegCloud, bound: float) -> None:
     """Build ``cloud``'s search structure for ``bound`` now (before threads share it)."""
-    if _grid(cloud, bound) is None:
+    if grid_for(cloud, bound) is None:
         _tree(cloud)
 
 
@@ -72,7 +73,7 @@ def nearest_within(
     if not bound > 0:
         raise ValueError(f"bound must be positive, got {bound}")
     q = np.ascontiguousarray(queries, dtype=np.float64)
-    grid = None if reference else _grid(cloud, bound)
+    grid = None if reference else grid_for(cloud, bound)
     if grid is None:
         d, _ = _tree(cloud).query(q, k=1, distance_upper_bound=bound)
         return np.asarray(d, dtype=np.float64)

@@ -18,7 +18,13 @@ import numpy as np
 
 from registration.errors import RegistrationInputError
 from registration.features import RegCloud, prepare_for_registration
-from registration.fine_align import GICP_NEIGHBOURS, fine_align, gicp_structures, prepare_target
+from registration.fine_align import (
+    FINE_BACKENDS,
+    GICP_NEIGHBOURS,
+    fine_align,
+    gicp_structures,
+    prepare_target,
+)
 from registration.global_align import GlobalResult, estimate
 from registration.nearest import nearest_within, prepare_nearest
 
@@ -37,6 +43,10 @@ class RegistrationConfig:
         fine_method: ``"GICP"``, ``"PLANE_ICP"`` or ``"none"`` (global estimate only).
         fine_max_distance: fine alignment's correspondence distance, metres (None: 2 voxels).
         fine_iterations: most fine-alignment iterations.
+        fine_backend: who runs GICP: ``"rpr"`` (:mod:`registration.gicp`, on the clouds' own
+            normals, no neighbour search; the default) or ``"small_gicp"`` (its k-nearest
+            covariances; PLANE_ICP always runs there). Measured on the 18 KITTI pairs of
+            bench/registration.py: the same success and pose errors, the fine step ~3x cheaper.
         fine_min_inliers: the fine step runs only when the global estimate has at least this
             many inliers. From a wrong start GICP spends its whole iteration budget and more
             (measured: 195 ms for an unrelated pair against 7 ms for a revisit), and no fine
@@ -83,6 +93,7 @@ class RegistrationConfig:
     fine_method: str = "GICP"
     fine_max_distance: float | None = None
     fine_iterations: int = 20
+    fine_backend: str = "rpr"
     fine_min_inliers: int = 5
     fitness_distance: float | None = None
     fine_candidates: int | None = 1
@@ -96,6 +107,10 @@ class RegistrationConfig:
         if self.fine_method not in ("GICP", "PLANE_ICP", "none"):
             raise RegistrationInputError(
                 f"fine_method must be 'GICP', 'PLANE_ICP' or 'none', got {self.fine_method!r}"
+            )
+        if self.fine_backend not in FINE_BACKENDS:
+            raise RegistrationInputError(
+                f"fine_backend must be one of {', '.join(FINE_BACKENDS)}, got {self.fine_backend!r}"
             )
         if self.max_keypoints < 3 or self.max_matches < 3:
             raise RegistrationInputError("max_keypoints and max_matches must be at least 3")
@@ -206,6 +221,15 @@ def _threshold(cfg: RegistrationConfig) -> float:
     return cfg.inlier_threshold if cfg.inlier_threshold is not None else 1.5 * cfg.voxel
 
 
+def _fine_distance(cfg: RegistrationConfig) -> float:
+    return cfg.fine_max_distance if cfg.fine_max_distance is not None else 2.0 * cfg.voxel
+
+
+def _uses_small_gicp(cfg: RegistrationConfig) -> bool:
+    """Whether the fine step needs small_gicp's structures (PLANE_ICP, or its GICP)."""
+    return cfg.fine_method == "PLANE_ICP" or (cfg.fine_method == "GICP" and cfg.fine_backend == "small_gicp")
+
+
 def _global(src: RegCloud, tgt: RegCloud, cfg: RegistrationConfig) -> tuple[GlobalResult, float]:
     """The global estimate of ``src -> tgt`` and the milliseconds it took."""
     t0 = time.perf_counter()
@@ -234,7 +258,7 @@ def _finish(src: RegCloud, tgt: RegCloud, stage: tuple[GlobalResult, float],
     transform = glob.transform
     refined = refine and cfg.fine_method != "none" and glob.inliers >= max(3, cfg.fine_min_inliers)
     if refined:
-        dmax = cfg.fine_max_distance if cfg.fine_max_distance is not None else 2.0 * cfg.voxel
+        dmax = _fine_distance(cfg)
         transform = fine_align(
             src,
             tgt,
@@ -242,6 +266,7 @@ def _finish(src: RegCloud, tgt: RegCloud, stage: tuple[GlobalResult, float],
             method=cfg.fine_method,
             max_correspondence_distance=dmax,
             max_iterations=cfg.fine_iterations,
+            backend=cfg.fine_backend,
         ).transform
     t3 = time.perf_counter()
     # Score the final transform: fitness/RMSE on all voxel points, inliers on the matches.
@@ -320,7 +345,7 @@ def verify_candidates(
         # fine step would build on the same points, only earlier.
         gicp_future: list[Future] = []
         on_points = None
-        if submit is not None and raw_query and candidates and cfg.fine_method != "none":
+        if submit is not None and raw_query and candidates and _uses_small_gicp(cfg):
             def on_points(points: np.ndarray) -> None:
                 gicp_future.append(submit(gicp_structures, points, GICP_NEIGHBOURS))
         q = _as_cloud(query, cfg, "query", on_points)
@@ -344,7 +369,8 @@ def verify_candidates(
         if gicp_future:
             q._cache.setdefault(f"gicp:{GICP_NEIGHBOURS}", gicp_future[0].result())
         if cfg.fine_method != "none" and fine:
-            prepare_target(q, cfg.fine_method)
+            prepare_target(q, cfg.fine_method, backend=cfg.fine_backend,
+                           max_correspondence_distance=_fine_distance(cfg))
         results = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=i in fine),
                       list(range(done)))
     results += [
