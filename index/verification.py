@@ -101,25 +101,26 @@ def confidence_of(inliers: int, fitness: float, calibration: dict) -> float:
     return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
 
 
-def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
-           config: RegistrationConfig | None = None, calibration: dict | None = None,
-           workers: int = 1) -> Verdict:
-    """Register the query scan (sensor frame, metres) against stored candidates and decide.
+@dataclass(frozen=True)
+class PreparedQuery:
+    """A query's registration cloud, computed once (:func:`prepare_query`), and the ms it took.
 
-    Args:
-        map_index: an open ``MapIndex`` with stored clouds.
-        query_points: (n, 3+) raw points of the query.
-        candidate_ids: the descriptor search's ids, best first (-1 padding is skipped).
-        config: registration settings (default: the builder's).
-        calibration: the manifest's calibration (default: :data:`DEFAULT_CALIBRATION`).
-        workers: threads registering candidates side by side.
+    ``cloud`` is None where the scan has too few points to register: its verdict is ``unknown``.
+    The service computes it while the encoder runs, so the verification after the search starts
+    from it.
     """
+
+    cloud: RegCloud | None
+    ms: float
+
+
+def prepare_query(query_points: np.ndarray, config: RegistrationConfig | None = None) -> PreparedQuery:
+    """The query's registration features (sensor frame, metres; a benchmark-form cloud is
+    scaled as the builder scales such entries), for :func:`verify`."""
     import time
 
-    _one_blas_thread()
     t0 = time.perf_counter()
-    cfg = config or RegistrationConfig()
-    cal = calibration or DEFAULT_CALIBRATION
+    _one_blas_thread()
     xyz = np.asarray(query_points, np.float64)[:, :3]
     if len(xyz) and np.linalg.norm(xyz, axis=1).max() <= 1.01:
         # a benchmark-form cloud (unit ball; no real scan fits in a metre): the builder's scale
@@ -127,8 +128,39 @@ def verify(map_index, query_points: np.ndarray, candidate_ids: list[int], *,
 
         xyz = xyz * NOMINAL_SUBMAP_RADIUS_M
     try:
-        query = prepare_registration(xyz, cfg)
+        cloud = prepare_registration(xyz, config or RegistrationConfig())
     except RegistrationInputError:  # too few points to register: nothing can be verified
+        cloud = None
+    return PreparedQuery(cloud, (time.perf_counter() - t0) * 1e3)
+
+
+def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: list[int], *,
+           config: RegistrationConfig | None = None, calibration: dict | None = None,
+           workers: int = 1) -> Verdict:
+    """Register the query scan (sensor frame, metres) against stored candidates and decide.
+
+    Args:
+        map_index: an open ``MapIndex`` with stored clouds.
+        query_points: (n, 3+) raw points of the query, or its :func:`prepare_query` (made with
+            the same ``config``).
+        candidate_ids: the descriptor search's ids, best first (-1 padding is skipped).
+        config: registration settings (default: the builder's).
+        calibration: the manifest's calibration (default: :data:`DEFAULT_CALIBRATION`).
+        workers: threads registering candidates side by side.
+
+    Returns:
+        The :class:`Verdict`; its ``verify_ms`` counts the query's features only where they were
+        computed here (raw points given).
+    """
+    import time
+
+    _one_blas_thread()
+    t0 = time.perf_counter()
+    cfg = config or RegistrationConfig()
+    cal = calibration or DEFAULT_CALIBRATION
+    prepared = query_points if isinstance(query_points, PreparedQuery) else prepare_query(query_points, cfg)
+    query = prepared.cloud
+    if query is None:
         return Verdict("unknown", 0.0, [], (time.perf_counter() - t0) * 1e3)
     entries = []
     for rank, cid in enumerate(int(c) for c in candidate_ids):

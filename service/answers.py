@@ -29,7 +29,8 @@ class Verified:
     fitness: float | None
     inliers: int | None
     scale: str | None
-    ms: float
+    ms: float  # verification after the search (the query's features included where computed here)
+    features_ms: float = 0.0  # the query's features, where computed before (beside the encoder)
 
 
 def pose_of(matrix: np.ndarray) -> Pose:
@@ -40,18 +41,21 @@ def pose_of(matrix: np.ndarray) -> Pose:
                 orientation=Orientation(qw=qw, qx=qx, qy=qy, qz=qz, yaw=yaw_from_quaternion(qw, qx, qy, qz)))
 
 
-def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: int,
+def verify_matches(index: Any, query: Any, matches: list[Match], verify_k: int,
                    threads: int = 1, descriptor: np.ndarray | None = None) -> Verified:
     """Register the query against its top ``verify_k`` matches and re-rank them (CPU work).
+
+    ``query`` is the raw scan, or its registration features computed earlier
+    (:func:`index.verification.prepare_query`, the service's: beside the encoder).
 
     ``descriptor`` (the query's) scores an entry that verification adds at the verified pose, one
     the search did not return (:func:`index.verification.verify`); without it such an entry is
     left out of the matches.
     """
-    from index.verification import verify
+    from index.verification import PreparedQuery, verify
 
     head = matches[:verify_k]
-    verdict = verify(index, raw, [m.id for m in head], calibration=index.calibration,
+    verdict = verify(index, query, [m.id for m in head], calibration=index.calibration,
                      workers=threads)
     by_id = {m.id: m for m in matches}  # an entry added at the pose may be a match past verify_k
     rank_of = {m.id: n for n, m in enumerate(matches, start=1)}
@@ -75,7 +79,7 @@ def verify_matches(index: Any, raw: np.ndarray, matches: list[Match], verify_k: 
     scale = None if best is None else ("metric" if best.metric else "normalised")
     return Verified(reranked, verdict.status, verdict.confidence, pose,
                     None if best is None else best.fitness, None if best is None else best.inliers,
-                    scale, verdict.verify_ms)
+                    scale, verdict.verify_ms, query.ms if isinstance(query, PreparedQuery) else 0.0)
 
 
 def _matches_at_pose(index: Any, ids: list[int], descriptor: np.ndarray | None) -> dict[int, Match]:

@@ -101,7 +101,10 @@ class Timings(BaseModel):
     queue: float = Field(description="waiting for the encoder's batch to start")
     encode: float = Field(description="the encoder call (shared by every cloud in its batch)")
     search: float
-    verify: float = Field(0.0, description="registering the top candidates (0 where unverified)")
+    verify_features: float = Field(0.0, description="the query's registration features, computed "
+                                   "beside the encoder (0 where unverified)")
+    verify: float = Field(0.0, description="registering the top candidates after the search "
+                          "(0 where unverified)")
     total: float
 
 

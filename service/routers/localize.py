@@ -81,17 +81,38 @@ def _localization(matches: list[Match], verified: Verified | None, scan: Prepare
         batch_size=batch.batch_size,
         timings_ms=Timings(parse=scan.parse_ms, preprocess=scan.preprocess_ms, queue=batch.wait_ms,
                            encode=batch.encode_ms, search=search_ms,
+                           verify_features=verified.features_ms if verified else 0.0,
                            verify=verified.ms if verified else 0.0, total=total_ms),
         index_id=index.index_id, weights_digest=encoder.weights_digest,
         request_id=request_id_var.get())
 
 
-async def _checked(rt: Any, index: Any, scan: PreparedScan, matches: list[Match], verify: bool,
-                   verify_k: int, top_k: int, descriptor: np.ndarray) -> tuple[list[Match], Verified | None]:
-    """The matches cut to ``top_k``, and their verification where asked and possible."""
+def _query_features(rt: Any, scan: PreparedScan, verify: bool) -> asyncio.Task | None:
+    """Start the query's registration features (they need the scan only) so that they run
+    beside the encoder: at one request in flight the preprocessing pool's thread is otherwise
+    idle while the encoder works, and verification after the search starts from them."""
     if not verify:
+        return None
+    from index.verification import prepare_query
+
+    return asyncio.ensure_future(rt.run(prepare_query, scan.raw))
+
+
+async def _drop(tasks: list[asyncio.Task | None]) -> None:
+    """Wait out query features no answer will use (the request failed before verifying)."""
+    pending = [t for t in tasks if t is not None]
+    if pending:
+        await asyncio.gather(*pending, return_exceptions=True)
+
+
+async def _checked(rt: Any, index: Any, features: asyncio.Task | None, matches: list[Match],
+                   verify_k: int, top_k: int, descriptor: np.ndarray) -> tuple[list[Match], Verified | None]:
+    """The matches cut to ``top_k``, and their verification where asked and possible
+    (``features``: the :func:`_query_features` task, None where not verified)."""
+    if features is None:
         return matches[:top_k], None
-    verified = await rt.run(verify_matches, index, scan.raw, matches, verify_k,
+    query = await features
+    verified = await rt.run(verify_matches, index, query, matches, verify_k,
                             rt.settings.verify_threads, descriptor)
     return matches, Verified(**{**verified.__dict__, "matches": verified.matches[:top_k]})
 
@@ -108,12 +129,17 @@ async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encod
     scans = await read_scans(request, settings.max_body_bytes, max_files=1)
     scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points,
                         index.prepare_config)
-    batch = await batcher.submit(scan.cloud[None])
     verify = verify and index.has_clouds
-    [matches], search_ms = await rt.run(search, index, batch.descriptors,
-                                        max(top_k, verify_k) if verify else top_k)
+    features = _query_features(rt, scan, verify)
+    try:
+        batch = await batcher.submit(scan.cloud[None])
+        [matches], search_ms = await rt.run(search, index, batch.descriptors,
+                                            max(top_k, verify_k) if verify else top_k)
+    except BaseException:
+        await _drop([features])
+        raise
     metrics.search.observe(search_ms / 1e3)
-    matches, verified = await _checked(rt, index, scan, matches, verify, verify_k, top_k,
+    matches, verified = await _checked(rt, index, features, matches, verify_k, top_k,
                                        batch.descriptors[0])
     return _localization(matches, verified, scan, batch, search_ms,
                          (time.perf_counter() - t0) * 1e3, index, encoder)
@@ -139,13 +165,18 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
             raise name_error(exc, name, pos) from None
 
     prepared = await asyncio.gather(*(one(i, n, d) for i, (n, d) in enumerate(scans)))
-    batch = await batcher.submit(np.stack([p.cloud for p in prepared]))
     verify = verify and index.has_clouds
-    rows, search_ms = await rt.run(search, index, batch.descriptors,
-                                   max(top_k, verify_k) if verify else top_k)
+    features = [_query_features(rt, p, verify) for p in prepared]
+    try:
+        batch = await batcher.submit(np.stack([p.cloud for p in prepared]))
+        rows, search_ms = await rt.run(search, index, batch.descriptors,
+                                       max(top_k, verify_k) if verify else top_k)
+    except BaseException:
+        await _drop(features)
+        raise
     metrics.search.observe(search_ms / 1e3)
-    checked = await asyncio.gather(*(_checked(rt, index, p, m, verify, verify_k, top_k, d)
-                                     for m, p, d in zip(rows, prepared, batch.descriptors, strict=True)))
+    checked = await asyncio.gather(*(_checked(rt, index, f, m, verify_k, top_k, d)
+                                     for m, f, d in zip(rows, features, batch.descriptors, strict=True)))
     total = (time.perf_counter() - t0) * 1e3
     results = [_localization(m, v, p, batch, search_ms, total, index, encoder)
                for (m, v), p in zip(checked, prepared, strict=True)]
@@ -154,6 +185,7 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
         timings_ms=Timings(parse=sum(p.parse_ms for p in prepared),
                            preprocess=sum(p.preprocess_ms for p in prepared), queue=batch.wait_ms,
                            encode=batch.encode_ms, search=search_ms,
+                           verify_features=sum(v.features_ms for _, v in checked if v is not None),
                            verify=sum(v.ms for _, v in checked if v is not None), total=total),
         index_id=index.index_id, weights_digest=encoder.weights_digest,
         request_id=request_id_var.get())

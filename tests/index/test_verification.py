@@ -16,6 +16,7 @@ from index.sources import read_map
 from index.store import MapIndex
 from index.verification import (
     fit_logistic,
+    prepare_query,
     record_pose,
     threshold_for_precision,
     verify,
@@ -147,6 +148,26 @@ def read_map_record(item):
     from index.build import _record
 
     return _record(0, item)
+
+
+def test_a_query_prepared_beforehand_gives_the_same_verdict(kitti_even):
+    # The service computes the query's features beside the encoder (prepare_query): the verdict
+    # must be the one verify reaches from the raw points, and a scan too small to register is
+    # unknown either way.
+    idx_dir, items = kitti_even
+    points = read_scan(items[5].path, "kitti")[:, :3]
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        direct = verify(mi, points, [0, 8, 2, 6, 4])
+        prepared = prepare_query(points)
+        assert prepared.cloud is not None and prepared.ms > 0
+        later = verify(mi, prepared, [0, 8, 2, 6, 4])
+        assert later.status == direct.status and later.confidence == direct.confidence
+        assert [c.id for c in later.candidates] == [c.id for c in direct.candidates]
+        assert [c.inliers for c in later.candidates] == [c.inliers for c in direct.candidates]
+        np.testing.assert_array_equal(later.best.pose, direct.best.pose)
+        tiny = prepare_query(points[:5])
+        assert tiny.cloud is None
+        assert verify(mi, tiny, [0, 2]).status == "unknown" == verify(mi, points[:5], [0, 2]).status
 
 
 def test_a_place_the_map_lacks_is_unknown(kitti_even):

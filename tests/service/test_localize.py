@@ -33,7 +33,7 @@ def test_rotated_query_of_a_mapped_place_is_found_first(client, place, angle):
     assert body["matches"][0]["distance"] == pytest.approx(
         np.sqrt(max(2 - 2 * body["matches"][0]["score"], 0.0)), abs=1e-5)
     assert body["points"] == 4096
-    assert set(body["timings_ms"]) == {"parse", "preprocess", "queue", "encode", "search", "verify", "total"}
+    assert set(body["timings_ms"]) == {"parse", "preprocess", "queue", "encode", "search", "verify_features", "verify", "total"}
     assert body["weights_digest"] == client.get("/ready").json()["weights_digest"]
     assert body["index_id"] == client.get("/index").json()["index_id"]
     assert r.headers["x-request-id"] == body["request_id"]

@@ -73,7 +73,8 @@ def test_an_unmapped_kitti_frame_is_answered_with_its_pose(kitti_client, turn):
     assert [pose["orientation"][k] for k in ("qw", "qx", "qy", "qz")] == pytest.approx(q)
     assert body["matches"][0]["id"] == answer["submap_id"] and body["matches"][0]["check"] is not None
     assert len(body["matches"]) == 3 and [m["rank"] for m in body["matches"]] == [1, 2, 3]
-    assert body["timings_ms"]["verify"] > 0
+    # the query's features ran beside the encoder, the rest after the search
+    assert body["timings_ms"]["verify"] > 0 and body["timings_ms"]["verify_features"] > 0
 
 
 def test_verify_false_is_the_descriptor_fast_path(kitti_client):
@@ -85,7 +86,7 @@ def test_verify_false_is_the_descriptor_fast_path(kitti_client):
     assert body["answer"]["status"] == "unverified"
     assert body["answer"]["pose"] is None and body["answer"]["confidence"] is None
     assert all(m["check"] is None for m in body["matches"]) and len(body["matches"]) == 4
-    assert body["timings_ms"]["verify"] == 0
+    assert body["timings_ms"]["verify"] == 0 and body["timings_ms"]["verify_features"] == 0
     scores = [m["score"] for m in body["matches"]]
     assert scores == sorted(scores, reverse=True)
 
@@ -177,3 +178,33 @@ def mi_descriptor(index_dir, submap_id):
 
     with MapIndex.open(index_dir, expected_spec=None) as mi:
         return mi.faiss_index.reconstruct(int(submap_id))
+
+
+def test_a_request_failing_at_the_encoder_waits_for_its_query_features(kitti_client, monkeypatch):
+    # The query's registration features start beside the encoder; when the encoder refuses the
+    # request (a full queue here), the answer is the encoder's error, sent only once the
+    # features' thread is done with the request.
+    import time
+
+    import index.verification as verification
+    from service.errors import OverloadedError
+
+    client, items = kitti_client
+    done = []
+    real = verification.prepare_query
+
+    def slow_features(points, config=None):
+        time.sleep(0.3)
+        out = real(points, config)
+        done.append(True)
+        return out
+
+    async def refuse(clouds):
+        raise OverloadedError("the encoder queue is full; retry shortly")
+
+    monkeypatch.setattr(verification, "prepare_query", slow_features)
+    monkeypatch.setattr(client.app.state.runtime.batcher, "submit", refuse)
+    r = client.post("/localize", params={"format": "kitti"}, headers=OCTET,
+                    content=kitti_bytes(read_scan(items[5].path, "kitti")[:, :3]))
+    assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"
+    assert done == [True]
