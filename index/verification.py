@@ -136,7 +136,7 @@ def prepare_query(query_points: np.ndarray, config: RegistrationConfig | None = 
 
 def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: list[int], *,
            config: RegistrationConfig | None = None, calibration: dict | None = None,
-           workers: int = 1) -> Verdict:
+           workers: int = 1, more_ids: list[int] | None = None) -> Verdict:
     """Register the query scan (sensor frame, metres) against stored candidates and decide.
 
     Args:
@@ -147,6 +147,10 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
         config: registration settings (default: the builder's).
         calibration: the manifest's calibration (default: :data:`DEFAULT_CALIBRATION`).
         workers: threads registering candidates side by side.
+        more_ids: the search's next candidates, registered only where the verdict on
+            ``candidate_ids`` is ``unknown``; the verdict is then taken on all of them. The
+            place a query misses in the top 10 is often in the next 15 (opposite-direction
+            revisits above all), and a query answered ``matched`` pays nothing for them.
 
     Returns:
         The :class:`Verdict`; its ``verify_ms`` counts the query's features only where they were
@@ -162,8 +166,31 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
     query = prepared.cloud
     if query is None:
         return Verdict("unknown", 0.0, [], (time.perf_counter() - t0) * 1e3)
+    verified, by_id = _register(map_index, query, list(enumerate(int(c) for c in candidate_ids)), cfg, workers)
+    verdict = rescore(verified, by_id, cal)
+    if verdict.status == "unknown" and more_ids:
+        first = len(candidate_ids)
+        seen = {v.id for v in verified}
+        extra = [(first + n, int(c)) for n, c in enumerate(more_ids) if int(c) not in seen]
+        more, more_by_id = _register(map_index, query, extra, cfg, workers)
+        verified += more
+        by_id.update(more_by_id)
+        verdict = rescore(verified, by_id, cal)
+    extra = _entry_at_pose(map_index, verdict, by_id, cfg.fine_min_inliers)
+    if extra is not None:  # the map holds an entry nearer the verified pose than any candidate
+        stored = map_index.cloud(extra.id)
+        [r] = verify_candidates(query, [RegCloud.from_compact(stored.arrays)], cfg)
+        by_id[extra.id] = extra
+        verdict = rescore([*verified, _verified(-1, extra.id, stored, r, extra)], by_id, cal)
+    return replace(verdict, verify_ms=(time.perf_counter() - t0) * 1e3)
+
+
+def _register(map_index, query: RegCloud, ranked_ids: list[tuple[int, int]], cfg: RegistrationConfig,
+              workers: int) -> tuple[list[VerifiedCandidate], dict[int, SubmapRecord]]:
+    """Register ``query`` against the stored clouds of ``(rank, id)`` pairs (-1 ids and entries
+    without a cloud are skipped); the candidates and their records by id."""
     entries = []
-    for rank, cid in enumerate(int(c) for c in candidate_ids):
+    for rank, cid in ranked_ids:
         stored = map_index.cloud(cid) if cid >= 0 else None
         if stored is not None:
             entries.append((rank, cid, stored))
@@ -172,15 +199,7 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
     records = map_index.metadata([cid for _, cid, _ in entries])
     verified = [_verified(rank, cid, stored, r, rec)
                 for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True)]
-    by_id = {r.id: r for r in records if r is not None}
-    verdict = rescore(verified, by_id, cal)
-    extra = _entry_at_pose(map_index, verdict, by_id, cfg.fine_min_inliers)
-    if extra is not None:  # the map holds an entry nearer the verified pose than any candidate
-        stored = map_index.cloud(extra.id)
-        [r] = verify_candidates(query, [RegCloud.from_compact(stored.arrays)], cfg)
-        by_id[extra.id] = extra
-        verdict = rescore([*verified, _verified(-1, extra.id, stored, r, extra)], by_id, cal)
-    return replace(verdict, verify_ms=(time.perf_counter() - t0) * 1e3)
+    return verified, {r.id: r for r in records if r is not None}
 
 
 def _verified(rank: int, cid: int, stored, r, rec: SubmapRecord | None) -> VerifiedCandidate:

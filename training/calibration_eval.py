@@ -57,6 +57,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--index", type=Path, default=None,
                    help="build the map's index here and keep it; an index already there (of the same data and "
                         "map runs) is reused and recalibrated (default: built in a temporary folder)")
+    p.add_argument("--more-k", type=int, default=0,
+                   help="where the top k leave a query unknown, also verify the search's candidates up to this rank "
+                        "(at most 25; default 0: off; the service's verify_more_k)")
     p.add_argument("--progress", action="store_true", help="progress bars")
     p.add_argument("--pool", type=Path, nargs="+", default=None, metavar="FOLDER",
                    help="instead of running: pool the calibration.json of earlier runs' --out folders (towns of "
@@ -70,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.pool:
         return _pool(args.pool, args.out, args.settings.split(",")[0])
+    if args.more_k and not args.k < args.more_k <= 25:
+        print(f"calibration_eval: error: --more-k must be 0 or in {args.k + 1}-25, got {args.more_k}", file=sys.stderr)
+        return 2
     from datasets.layout import read_dataset_json
     from model.encoder import Encoder, default_workers
     from model.errors import RprError, exit_code
@@ -92,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             regions=(read_dataset_json(args.data) or {}).get("test_regions", []), map_runs=map_runs, k=args.k, radius=5.0,
             balanced_queries=args.queries, calibration_queries=args.calibration_queries,
             calibration_methods=("inliers", "logistic"), work_dir=args.work, progress=args.progress,
-            index_dir=args.index)
+            index_dir=args.index, more_k=args.more_k)
     except RprError as exc:
         print(f"calibration_eval: error [{exc.code}]: {exc}", file=sys.stderr)
         return exit_code(exc)

@@ -207,7 +207,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                       calibration_queries: int = 100, seed: int = 0, work_dir: str | Path | None = None,
                       progress: bool = False, balanced_queries: int | None = None,
                       calibration_methods: Sequence[str] = ("logistic",),
-                      index_dir: str | Path | None = None) -> dict:
+                      index_dir: str | Path | None = None, more_k: int = 0) -> dict:
     """Build a map from part of ``scans``, verify the others' top-``k``, and score (see module doc).
 
     Args:
@@ -227,6 +227,9 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
             last is the index's and the one ``settings`` reports; ``by_calibration`` has all.
         index_dir: build the map's index here and keep it; where it already holds an index
             (of the same split: a previous run's), it is reused as it is and only calibrated.
+        more_k: where the top ``k`` leave a query ``unknown``, the search's candidates up to this
+            rank are registered too (:func:`index.verification.verify`'s ``more_ids``; at most
+            25, the search depth; 0: off).
 
     Returns:
         ``{"split", "calibration", "settings": {label: figures}, "queries": {label: [records]},
@@ -237,6 +240,9 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
     from index.errors import IndexError_
     from index.store import MapIndex
     from index.verification import rescore, verify
+
+    if more_k and not k < more_k <= SEARCH_DEPTH:
+        raise ValueError(f"more_k must be 0 or in {k + 1}-{SEARCH_DEPTH}, got {more_k}")
 
     if len({s.frame for s in scans}) > 1:
         raise DatasetError(f"the verified evaluation takes one frame at a time, found {len({s.frame for s in scans})} "
@@ -319,7 +325,8 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                         sims = db @ encoder.encode(cloud[None])[0]
                         order_ids = ids[np.argsort(-sims, kind="stable")[:SEARCH_DEPTH]]
                     right = [bool(near[row_of[int(c)]]) for c in order_ids]
-                    verdict = verify(mi, points, [int(c) for c in order_ids[:k]], calibration=cal)
+                    verdict = verify(mi, points, [int(c) for c in order_ids[:k]], calibration=cal,
+                                     more_ids=[int(c) for c in order_ids[k:more_k]])
                     best = verdict.best  # whose pose is answered; candidates[0] is the answer's entry
                     right_after = bool(verdict.candidates) and bool(near[row_of[int(verdict.candidates[0].id)]])
                     sim_of = {int(c): float(sims[row_of[int(c)]]) for c in order_ids} if cloud is not None else {}
@@ -375,7 +382,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
         "by_calibration": by_calibration,
         "split": {"map_scans": len(map_idx), "query_scans": len(query_idx), "map_runs": sorted({s.run for s in map_scans}),
                   "held_out_regions": list(regions or []), "map_fraction": map_fraction},
-        "k": k, "radius_m": radius, "unmapped_radius_m": unmapped_radius, "index_build_s": round(build_s, 1), "index_build": {
+        "k": k, "more_k": more_k, "radius_m": radius, "unmapped_radius_m": unmapped_radius, "index_build_s": round(build_s, 1), "index_build": {
             key: build.get(key) for key in ("count", "kind") if key in build},
         "calibration": calibration.get("calibration", calibration) if isinstance(calibration, dict) else calibration,
         "calibration_summary": {kk: v for kk, v in calibration.items() if kk != "calibration"},

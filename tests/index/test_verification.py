@@ -170,6 +170,20 @@ def test_a_query_prepared_beforehand_gives_the_same_verdict(kitti_even):
         assert verify(mi, tiny, [0, 2]).status == "unknown" == verify(mi, points[:5], [0, 2]).status
 
 
+def test_more_candidates_are_registered_only_for_an_unknown_verdict(kitti_even):
+    idx_dir, items = kitti_even
+    points = read_scan(items[5].path, "kitti")[:, :3]
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        # the first candidates settle it: the next ones are not registered
+        settled = verify(mi, points, [4, 6], more_ids=[0, 2])
+        assert settled.status == "matched" and {c.id for c in settled.candidates} <= {4, 6, 8}
+        # nothing to go on in the first list (an unrelated place's id absent, -1 padding): the next
+        # ones are registered, ranked after it, and decide
+        deeper = verify(mi, points, [-1], more_ids=[4, 6])
+        assert deeper.status == "matched" and deeper.best.id in (4, 6)
+        assert sorted(c.rank_before for c in deeper.candidates if c.rank_before >= 0)[:2] == [1, 2]
+
+
 def test_a_place_the_map_lacks_is_unknown(kitti_even):
     _need(SHARED_DATA / "kitti-mini" / "sequences" / "01")
     idx_dir, _ = kitti_even
