@@ -117,6 +117,9 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--no-verify", action="store_true",
                    help="descriptor ranking only (default: re-rank the top --verify-k by registration)")
     q.add_argument("--verify-k", type=int, default=10, help="candidates to verify (default 10)")
+    q.add_argument("--verify-more-k", type=int, default=None,
+                   help="where the top --verify-k leave the scan unknown, also verify the search's candidates "
+                        "up to this rank (0: never; default: the service's)")
     q.add_argument("--json", action="store_true")
 
     c = sub.add_parser("calibrate", help="fit the confidence of verified answers on the map's own revisits")
@@ -353,20 +356,24 @@ def _query(args) -> int:
     from model.io import format_from_suffix, read_scan
     from model.preprocess import prepare
 
+    from index.verification import DEFAULT_VERIFY_MORE_K, check_verify_depth
+
+    more_k = DEFAULT_VERIFY_MORE_K if args.verify_more_k is None else args.verify_more_k
+    check_verify_depth(args.verify_k, more_k)
     encoder = load_encoder(args.weights)
     with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
                        expected_weights_digest=encoder.weights_digest) as idx:
         points = read_scan(args.scan, args.format or format_from_suffix(args.scan))
         cloud = prepare(points, idx.prepare_config)
         descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)
-        scores, ids = idx.search(descriptor, max(args.k, 0 if args.no_verify else args.verify_k))
+        scores, ids = idx.search(descriptor, max(args.k, 0 if args.no_verify else max(args.verify_k, more_k)))
         hits = [(float(s), r) for s, r in zip(scores[0], idx.metadata(ids[0]), strict=True) if r is not None]
         verdict = None
         if not args.no_verify and idx.has_clouds:
             from index.verification import verify
 
             verdict = verify(idx, points, [r.id for _, r in hits[:args.verify_k]],
-                             calibration=idx.calibration)
+                             calibration=idx.calibration, more_ids=[r.id for _, r in hits[args.verify_k:more_k]])
             score_of = {r.id: s for s, r in hits}
             rec_of = {r.id: r for _, r in hits}
             added = [v.id for v in verdict.candidates if v.id not in rec_of]  # found at the verified pose

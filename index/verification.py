@@ -32,6 +32,9 @@ from registration import prepare as prepare_registration
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py). Calibrate a
 # map to replace it by its own fit.
+# Where the top verify_k leave a query unknown, the search's candidates up to this rank are
+# registered too (verify's more_ids; 0: never). See the module's measured figures.
+DEFAULT_VERIFY_MORE_K = 0
 # The verified pose looks up the map's entries this close (metres) for one nearer than the candidates.
 NEAR_POSE_RADIUS_M = 10.0
 
@@ -99,6 +102,17 @@ def confidence_of(inliers: int, fitness: float, calibration: dict) -> float:
     feature = inliers if calibration.get("feature", "inliers") == "inliers" else fitness
     z = calibration["a"] * feature + calibration["b"]
     return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
+
+
+def check_verify_depth(verify_k: int, more_k: int) -> None:
+    """Refuse a verification depth that cannot be meant: ``verify_k`` below 1, or a
+    ``more_k`` that is neither 0 (off) nor above ``verify_k``."""
+    from index.errors import IndexError_
+
+    if verify_k < 1:
+        raise IndexError_(f"verify_k must be at least 1, got {verify_k}")
+    if more_k != 0 and more_k <= verify_k:
+        raise IndexError_(f"verify_more_k must be 0 (off) or above verify_k ({verify_k}), got {more_k}")
 
 
 @dataclass(frozen=True)

@@ -42,11 +42,12 @@ def pose_of(matrix: np.ndarray) -> Pose:
 
 
 def verify_matches(index: Any, query: Any, matches: list[Match], verify_k: int,
-                   threads: int = 1, descriptor: np.ndarray | None = None) -> Verified:
+                   threads: int = 1, descriptor: np.ndarray | None = None, more_k: int = 0) -> Verified:
     """Register the query against its top ``verify_k`` matches and re-rank them (CPU work).
 
     ``query`` is the raw scan, or its registration features computed earlier
-    (:func:`index.verification.prepare_query`, the service's: beside the encoder).
+    (:func:`index.verification.prepare_query`, the service's: beside the encoder). Where the top
+    ``verify_k`` leave it unknown, the matches up to rank ``more_k`` are registered too.
 
     ``descriptor`` (the query's) scores an entry that verification adds at the verified pose, one
     the search did not return (:func:`index.verification.verify`); without it such an entry is
@@ -56,7 +57,7 @@ def verify_matches(index: Any, query: Any, matches: list[Match], verify_k: int,
 
     head = matches[:verify_k]
     verdict = verify(index, query, [m.id for m in head], calibration=index.calibration,
-                     workers=threads)
+                     workers=threads, more_ids=[m.id for m in matches[verify_k:more_k]])
     by_id = {m.id: m for m in matches}  # an entry added at the pose may be a match past verify_k
     rank_of = {m.id: n for n, m in enumerate(matches, start=1)}
     added = [c.id for c in verdict.candidates if c.id not in by_id]

@@ -57,6 +57,12 @@ def _read_file(path: Path) -> dict[str, Any]:
     return data
 
 
+def _default_more_k() -> int:
+    from index.verification import DEFAULT_VERIFY_MORE_K
+
+    return DEFAULT_VERIFY_MORE_K
+
+
 def default_encode_workers() -> int:
     """One single-threaded encoder worker per usable core, at most 8 (each holds ~0.3 GB at peak).
 
@@ -92,6 +98,9 @@ class ServiceSettings(BaseSettings):
     encode_workers: int = Field(default_factory=lambda: default_encode_workers(), ge=1, le=64,
                                 description="encoder calls running side by side (default: the cores, at most 8)")
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads inside each encoder call")
+    verify_more_k: int = Field(default_factory=lambda: _default_more_k(), ge=0, le=50,
+                               description="where a request's top verify_k leave its scan unknown, also "
+                               "register the search's candidates up to this rank (0: never)")
     verify_threads: int = Field(2, ge=1, le=64, description="threads registering one request's "
                                 "candidates side by side (POST /localize with verify=true)")
     shutdown_grace_s: int = Field(30, ge=1, le=3600, description="on SIGTERM, how long requests in "

@@ -53,6 +53,19 @@ _PRE = Query(False, description="the scan is already in benchmark form (4096 poi
 _VERIFY = Query(True, description="re-rank the top verify_k by registration and give the scan's pose, "
                 "a status and a confidence (false: descriptor ranking only, the fast path)")
 _VERIFY_K = Query(10, ge=1, le=50, description="candidates to register when verifying")
+_VERIFY_MORE_K = Query(None, ge=0, le=50, description="where the top verify_k leave the scan unknown, "
+                       "also register the search's candidates up to this rank (0: never; default: the "
+                       "server's verify_more_k)")
+
+
+def _more_k(settings: Any, verify_k: int, verify_more_k: int | None) -> int:
+    """The request's verify_more_k (the server's where not given), checked against verify_k."""
+    more = settings.verify_more_k if verify_more_k is None else verify_more_k
+    if more != 0 and more <= verify_k:
+        if verify_more_k is None:  # the server's default does not reach past this request's verify_k
+            return 0
+        raise BadRequestError(f"verify_more_k must be 0 (off) or above verify_k ({verify_k}), got {more}")
+    return more
 
 
 def search(index: Any, descriptors: np.ndarray, k: int) -> tuple[list[list[Match]], float]:
@@ -106,14 +119,15 @@ async def _drop(tasks: list[asyncio.Task | None]) -> None:
 
 
 async def _checked(rt: Any, index: Any, features: asyncio.Task | None, matches: list[Match],
-                   verify_k: int, top_k: int, descriptor: np.ndarray) -> tuple[list[Match], Verified | None]:
+                   verify_k: int, more_k: int, top_k: int, descriptor: np.ndarray
+                   ) -> tuple[list[Match], Verified | None]:
     """The matches cut to ``top_k``, and their verification where asked and possible
     (``features``: the :func:`_query_features` task, None where not verified)."""
     if features is None:
         return matches[:top_k], None
     query = await features
     verified = await rt.run(verify_matches, index, query, matches, verify_k,
-                            rt.settings.verify_threads, descriptor)
+                            rt.settings.verify_threads, descriptor, more_k)
     return matches, Verified(**{**verified.__dict__, "matches": verified.matches[:top_k]})
 
 
@@ -124,8 +138,10 @@ async def _checked(rt: Any, index: Any, features: asyncio.Task | None, matches: 
 async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encoder: EncoderDep,
                    rt: RuntimeDep, settings: SettingsDep, metrics: MetricsDep,
                    fmt: str = _FMT, top_k: int = _TOP_K, preprocessed: bool = _PRE,
-                   verify: bool = _VERIFY, verify_k: int = _VERIFY_K) -> Localization:
+                   verify: bool = _VERIFY, verify_k: int = _VERIFY_K,
+                   verify_more_k: int | None = _VERIFY_MORE_K) -> Localization:
     t0 = time.perf_counter()
+    more_k = _more_k(settings, verify_k, verify_more_k)
     scans = await read_scans(request, settings.max_body_bytes, max_files=1)
     scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points,
                         index.prepare_config)
@@ -134,12 +150,12 @@ async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encod
     try:
         batch = await batcher.submit(scan.cloud[None])
         [matches], search_ms = await rt.run(search, index, batch.descriptors,
-                                            max(top_k, verify_k) if verify else top_k)
+                                            max(top_k, verify_k, more_k) if verify else top_k)
     except BaseException:
         await _drop([features])
         raise
     metrics.search.observe(search_ms / 1e3)
-    matches, verified = await _checked(rt, index, features, matches, verify_k, top_k,
+    matches, verified = await _checked(rt, index, features, matches, verify_k, more_k, top_k,
                                        batch.descriptors[0])
     return _localization(matches, verified, scan, batch, search_ms,
                          (time.perf_counter() - t0) * 1e3, index, encoder)
@@ -151,8 +167,10 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
                          encoder: EncoderDep, rt: RuntimeDep, settings: SettingsDep,
                          metrics: MetricsDep, fmt: str = _FMT, top_k: int = _TOP_K,
                          preprocessed: bool = _PRE, verify: bool = _VERIFY,
-                         verify_k: int = _VERIFY_K) -> BatchLocalization:
+                         verify_k: int = _VERIFY_K,
+                         verify_more_k: int | None = _VERIFY_MORE_K) -> BatchLocalization:
     t0 = time.perf_counter()
+    more_k = _more_k(settings, verify_k, verify_more_k)
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise BadRequestError("/localize/batch expects a multipart form with one file per scan")
     scans = await read_scans(request, settings.max_body_bytes, max_files=settings.max_batch_files)
@@ -170,12 +188,12 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
     try:
         batch = await batcher.submit(np.stack([p.cloud for p in prepared]))
         rows, search_ms = await rt.run(search, index, batch.descriptors,
-                                       max(top_k, verify_k) if verify else top_k)
+                                       max(top_k, verify_k, more_k) if verify else top_k)
     except BaseException:
         await _drop(features)
         raise
     metrics.search.observe(search_ms / 1e3)
-    checked = await asyncio.gather(*(_checked(rt, index, f, m, verify_k, top_k, d)
+    checked = await asyncio.gather(*(_checked(rt, index, f, m, verify_k, more_k, top_k, d)
                                      for m, f, d in zip(rows, features, batch.descriptors, strict=True)))
     total = (time.perf_counter() - t0) * 1e3
     results = [_localization(m, v, p, batch, search_ms, total, index, encoder)

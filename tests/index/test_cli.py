@@ -58,6 +58,8 @@ def test_build_info_verify_query_remove_add(tmp_path, capsys, small_map, patched
     assert result["results"][0]["source"].endswith(key) and result["results"][0]["id"] == 11
     code, out, _ = _run(capsys, "query", idx, map_dir / key, "--format", "oxford", "-k", "2")
     assert code == 0 and out.splitlines()[1].split()[:2] == ["1", "11"]
+    code, _, err = _run(capsys, "query", idx, scan, "--verify-k", "10", "--verify-more-k", "5")
+    assert code == 7 and "verify_more_k must be 0 (off) or above verify_k (10), got 5" in err
 
     code, out, _ = _run(capsys, "remove", idx, "0-2,5", "7")
     assert code == 0 and "removed 5 submaps; 11 remain" in out

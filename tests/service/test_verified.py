@@ -208,3 +208,25 @@ def test_a_request_failing_at_the_encoder_waits_for_its_query_features(kitti_cli
                     content=kitti_bytes(read_scan(items[5].path, "kitti")[:, :3]))
     assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"
     assert done == [True]
+
+
+def test_verify_more_k_registers_the_next_candidates_of_an_unknown_scan(kitti_client):
+    client, _ = kitti_client
+    other = KITTI_MINI / "sequences" / "01" / "velodyne" / "000005.bin"
+    if not other.is_file():
+        pytest.skip(f"{other} not found (the project's ../shared/data)")
+    data = kitti_bytes(read_scan(other, "kitti")[:, :3])  # a place the map lacks: unknown
+    checked = {}
+    for more in (0, 3):
+        r = client.post("/localize", params={"format": "kitti", "top_k": 5, "verify_k": 1, "verify_more_k": more},
+                        content=data, headers=OCTET)
+        assert r.status_code == 200, r.text
+        assert r.json()["answer"]["status"] == "unknown"
+        checked[more] = sum(m["check"] is not None for m in r.json()["matches"])
+    assert checked == {0: 1, 3: 3}
+    r = client.post("/localize", params={"format": "kitti", "verify_k": 4, "verify_more_k": 3},
+                    content=data, headers=OCTET)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_request"
+    assert "verify_more_k must be 0 (off) or above verify_k (4), got 3" in r.json()["error"]["message"]
+    r = client.post("/localize", params={"format": "kitti", "verify_more_k": -1}, content=data, headers=OCTET)
+    assert r.status_code == 422
