@@ -353,10 +353,9 @@ def _query(args) -> int:
     import numpy as np
 
     from index.store import MapIndex
+    from index.verification import DEFAULT_VERIFY_MORE_K, check_verify_depth
     from model.io import format_from_suffix, read_scan
     from model.preprocess import prepare
-
-    from index.verification import DEFAULT_VERIFY_MORE_K, check_verify_depth
 
     more_k = DEFAULT_VERIFY_MORE_K if args.verify_more_k is None else args.verify_more_k
     check_verify_depth(args.verify_k, more_k)
