@@ -185,8 +185,8 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
     if verdict.status == "unknown" and more_ids:
         first = len(candidate_ids)
         seen = {v.id for v in verified}
-        extra = [(first + n, int(c)) for n, c in enumerate(more_ids) if int(c) not in seen]
-        more, more_by_id = _register(map_index, query, extra, cfg, workers)
+        deeper = [(first + n, int(c)) for n, c in enumerate(more_ids) if int(c) not in seen]
+        more, more_by_id = _register(map_index, query, deeper, cfg, workers)
         verified += more
         by_id.update(more_by_id)
         verdict = rescore(verified, by_id, cal)
