@@ -12,7 +12,8 @@ Prints, for the default configuration (and the fine-alignment variants):
 - GICP by registration/gicp.py (the default) and by small_gicp (``fine_backend``) side by side;
 - the verification scenario of issue 12: one query's features computed once, then 10 stored
   candidates (read back from their compact arrays) registered onto it, ms per query, with the
-  query turned 180 degrees in yaw or by a random SO(3) rotation.
+  query turned 180 degrees in yaw or by a random SO(3) rotation; and what is left of it after
+  the search when the query's features are computed before (the service: beside the encoder).
 
 Run: ``.venv/bin/python bench/registration.py [--repeats 3] [--json out.json] [--wide]``
 (``--wide``: the levelled against the axis-aligned voxel grid on 60 pairs as well). On a shared
@@ -205,6 +206,9 @@ def main() -> None:
         "default on small_gicp, 1 thread": (variants["GICP on small_gicp"], 1, "yaw180"),
         "default (top 1 refined), 2 threads": (cfg, 2, "yaw180"),
         "default on small_gicp, 2 threads": (variants["GICP on small_gicp"], 2, "yaw180"),
+        # the service computes the query's features beside the encoder: what is left after the search
+        "default, query features before, 1 thread": (cfg, 1, "yaw180+prepared"),
+        "default, query features before, 2 threads": (cfg, 2, "yaw180+prepared"),
         "default, 2 threads, SO(3) query": (cfg, 2, "so3"),
         "levelled grid, 2 threads, SO(3) query": (variants["GICP, levelled grid"], 2, "so3"),
         "early exit at 40 inliers, 1 thread": (
@@ -226,18 +230,21 @@ def main() -> None:
         for i, s in enumerate(SEQS):
             other = SEQS[(i + 1) % len(SEQS)]
             keys = [(s, f) for f in range(1, 10)] + [(other, 0)]
-            m = turn(qmode, i)
+            qturn, _, before = qmode.partition("+")
+            m = turn(qturn, i)
             q = raw[(s, 0)] @ m[:3, :3].T
             ts, cs = [], []
             for _ in range(args.repeats):
                 cands = [RegCloud.from_compact(compact[k]) for k in keys]
+                if before:  # prepared outside the timer, a fresh cloud each repeat
+                    q = prepare(raw[(s, 0)] @ m[:3, :3].T, vcfg)
                 t, c = time.perf_counter(), time.process_time()
                 res = verify_candidates(q, cands, vcfg, workers=workers)
                 ts.append((time.perf_counter() - t) * 1e3)
                 cs.append((time.process_time() - c) * 1e3)
             per_query.append(float(np.median(ts)))
             cpu.append(float(np.median(cs)))
-            feat_q.append(res[0].stages_ms["features"])
+            feat_q.append(0.0 if before else res[0].stages_ms["features"])
             for k in sums:
                 sums[k].append(sum(r.stages_ms[k] for r in res))
             best = max(range(len(res)), key=lambda j: (res[j].inliers, res[j].fitness))
