@@ -93,6 +93,43 @@ class GeM(nn.Module):
         p = self.p.clamp(min=1.0)
         return x.clamp(min=self.eps).pow(p).mean(dim=1).pow(1.0 / p)
 
+    def forward_train(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` with a cheaper backward (the training fast path): equal up to rounding.
+
+        ``pow`` with a tensor exponent is a slow scalar loop on the CPU, and its autograd
+        backward runs two more (``p x^(p-1)`` and ``x^p log x``) plus masks: ~100 ms of a
+        batch-8 step. :class:`_GeMFunction` computes ``x^p`` as ``exp(p log x)`` and reuses
+        ``log x`` and ``x^p`` in its hand-written backward (36 ms, measured).
+        """
+        return _GeMFunction.apply(x, self.p.clamp(min=1.0), self.eps)
+
+
+class _GeMFunction(torch.autograd.Function):
+    """``x.clamp(min=eps).pow(p).mean(dim=1).pow(1 / p)`` for x (B, N, C) and a scalar p,
+    with its gradients for x and p (tests/model/test_train_fast_path.py holds them equal to
+    autograd's on the plain form)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, p: torch.Tensor, eps: float):  # type: ignore[override]
+        kept = x >= eps  # clamp passes the gradient where x >= eps, as torch.clamp's backward does
+        log_x = x.clamp(min=eps).log_()
+        x_p = torch.exp(log_x * p)
+        m = x_p.mean(dim=1)
+        out = m.pow(1.0 / p)
+        ctx.save_for_backward(kept, log_x, x_p, m, out, p)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        kept, log_x, x_p, m, out, p = ctx.saved_tensors
+        n = x_p.shape[1]
+        # out = m^(1/p): d out / d m = out / (p m); m = mean_n x^p: d m / d x = p x^(p-1) / n
+        grad_m = grad * out / (p * m)
+        grad_x = torch.exp(log_x * (p - 1)).mul_((grad_m * (p / n)).unsqueeze(1)).mul_(kept)
+        # d out / d p = out (d log m / d p / p - log m / p^2), d log m / d p = mean_n(x^p log x) / m
+        grad_p = (grad * out * ((x_p * log_x).mean(dim=1) / (p * m) - m.log() / (p * p))).sum()
+        return grad_x, grad_p, None
+
 
 class NetVLAD(nn.Module):
     """NetVLAD aggregation (soft-assigned residuals to learned centres), then a linear map to out_dim."""
@@ -137,10 +174,10 @@ class RPRNet(nn.Module):
     """The RPR-Net encoder: a prepared cloud (and its neighbourhoods) in, a unit descriptor out.
 
     Given a ``gather_contract`` (the trainer sets ``training.gather_contract.gather_contract``),
-    with gradients enabled on the CPU the blocks run :meth:`ARIConv.forward_indexed`, which
-    computes the same function with a backward pass about twice as cheap; without gradients
-    (inference, validation), or without one (None, the default), they run
-    :meth:`ARIConv.forward`, unchanged.
+    with gradients enabled on the CPU the blocks run :meth:`ARIConv.forward_indexed` and GeM
+    :meth:`GeM.forward_train`, which compute the same function with a backward pass about twice
+    as cheap; without gradients (inference, validation), or without one (None, the default),
+    they run :meth:`ARIConv.forward` and :meth:`GeM.forward`, unchanged.
     """
 
     gather_contract: GatherContraction | None = None
@@ -192,8 +229,10 @@ class RPRNet(nn.Module):
         rif_seeds = rotation_invariant_features(seeds_xyz, gather_neighbours(seeds_xyz, geometry.to_seeds),
                                                 self.config.families)
         clock("features")
-        contract = self.gather_contract
-        if contract is not None and not reference and torch.is_grad_enabled() and pts.device.type == "cpu":
+        # the training fast path: a compiled contraction, gradients on, on the CPU
+        contract = (self.gather_contract if not reference and torch.is_grad_enabled() and pts.device.type == "cpu"
+                    else None)
+        if contract is not None:
             def conv(layer: ARIConv, rifs: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
                 # same function, cheaper backward (ARIConv.forward_indexed)
                 return layer.forward_indexed(rifs, inp, geometry.to_seeds, contract)
@@ -214,7 +253,8 @@ class RPRNet(nn.Module):
         last = self.transition(torch.cat(outputs[1:], dim=-1)) if self.config.dense else outputs[-1]
         x = conv(self.head, rif_seeds, last)
         clock("block5")
-        out = F.normalize(self.pool(x), dim=-1)
+        pooled = self.pool.forward_train(x) if contract is not None and isinstance(self.pool, GeM) else self.pool(x)
+        out = F.normalize(pooled, dim=-1)
         clock("pooling")
         return out
 
