@@ -499,7 +499,8 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                       progress: bool = False,
                       on_prepared: Callable[[RotationSetting, list[np.ndarray | None]], None] | None = None,
                       on_setting: Callable[[dict], None] | None = None,
-                      rerank: int = 0, rerank_methods: Sequence[str] | None = None) -> dict:
+                      rerank: int = 0, rerank_methods: Sequence[str] | None = None,
+                      rerank_more: int = 0) -> dict:
     """Every method under every rotation on one source: ``{"rows": [...], "failures": {...}}``.
 
     Each row: dataset, profile (``all`` and each profile), model, rotation, and the figures of
@@ -535,7 +536,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                 t0 = time.perf_counter()
                 pools = [c[valid[c]] for c in data.candidates]
                 rr = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress,
-                                            pools=pools)
+                                            pools=pools, more_k=rerank_more)
                 timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
                 answers.append((f"{method.name}+reg", rr.found, rr.top1_distance, rr.localised()))
                 answers.append((f"{method.name}+pose", rr.found_near, rr.top1_distance, rr.localised()))

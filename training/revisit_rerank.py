@@ -58,7 +58,7 @@ class Reranked(NamedTuple):
 def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray], k: int = DEFAULT_RERANK_K,
                            seed: int = 0, config=None, progress: bool = False,
                            trusted_inliers: int | None = None,
-                           pools: Sequence[np.ndarray] | None = None) -> Reranked:
+                           pools: Sequence[np.ndarray] | None = None, more_k: int = 0) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -72,6 +72,10 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
         pools: per query, every scan it may be answered with (the protocol's candidates): where
             given, the pool's scan nearest the pose may come to the top.
+        more_k: where the top ``k``'s best registration leaves the query ``unknown`` under the
+            uncalibrated default (:data:`index.verification.DEFAULT_CALIBRATION`: fewer than 15
+            inliers), the list's candidates up to this rank are registered too and re-ordered
+            with the first ``k``, as the service's ``verify_more_k`` (0: off).
 
     Returns:
         A :class:`Reranked`.
@@ -89,10 +93,12 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
 
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
+    if more_k and more_k <= k:
+        raise ValueError(f"more_k must be 0 or above k ({k}), got {more_k}")
     cfg = config or RegistrationConfig()
     if trusted_inliers is None:
         trusted_inliers = cfg.fine_min_inliers
-    from index.verification import NEAR_POSE_RADIUS_M
+    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
     clouds: dict[int, object] = {}
 
@@ -125,17 +131,24 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             out.append(cand)
             near.append(cand)
             continue
-        head, tail = cand[:k], cand[k:]
         query = cloud(i)
-        stored = [(j, cloud(int(c))) for j, c in enumerate(head.tolist())]
-        usable = [(j, c) for j, c in stored if c is not None]
-        inliers = np.zeros(len(head), np.int64)
-        fitness = np.zeros(len(head))
+        depth = min(len(cand), max(k, more_k))
+        inliers = np.zeros(depth, np.int64)
+        fitness = np.zeros(depth)
         transforms: dict[int, np.ndarray] = {}
-        if query is not None and usable:
-            results = verify_candidates(query, [c for _, c in usable], cfg)
-            for (j, _), r in zip(usable, results, strict=True):
-                inliers[j], fitness[j], transforms[j] = r.inliers, r.fitness, r.transform
+
+        n = min(k, depth)
+        scores = (inliers, fitness, transforms)
+        if query is not None:
+            _register_ranks(query, [(j, cloud(int(cand[j]))) for j in range(n)], cfg, verify_candidates, scores)
+        best = int(np.argmax(inliers[:n])) if n else 0
+        if query is not None and more_k and depth > n and \
+                confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
+            # unknown on the first k: the next candidates too, as the service's verify_more_k
+            _register_ranks(query, [(j, cloud(int(cand[j]))) for j in range(n, depth)], cfg, verify_candidates, scores)
+            n = depth
+        head, tail = cand[:n], cand[n:]
+        inliers, fitness = inliers[:n], fitness[:n]
         order = sorted(range(len(head)), key=lambda j: (-inliers[j], -fitness[j], j))
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -float(inliers[order[0]])
@@ -159,6 +172,17 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         bar.update(1)
     bar.close()
     return Reranked(out, top1, pose_error, near)
+
+
+def _register_ranks(query, ranked_clouds: list, cfg, verify_candidates, scores: tuple) -> None:
+    """Register ``query`` onto the ``(rank, cloud)`` pairs (None clouds skipped) and write each
+    rank's inliers, fitness and transform into ``scores`` = (inliers, fitness, transforms)."""
+    inliers, fitness, transforms = scores
+    usable = [(j, c) for j, c in ranked_clouds if c is not None]
+    if usable:
+        results = verify_candidates(query, [c for _, c in usable], cfg)
+        for (j, _), r in zip(usable, results, strict=True):
+            inliers[j], fitness[j], transforms[j] = r.inliers, r.fitness, r.transform
 
 
 def order_near_pose(positions: np.ndarray, position: np.ndarray) -> np.ndarray:

@@ -186,6 +186,9 @@ def test_cli_writes_the_report_and_refuses_bad_options(toy, tmp_path, capsys):
     assert (out / "revisit.md").read_text().count("| toy64 | scancontext |") == 2
     assert (out / f"revisit-pr-{toy.name}.png").stat().st_size > 1000
     assert main(["--protocol", "revisit", "--data", str(toy), "--radius", "-1", "--out", str(out)]) == 8
+    assert main(["--protocol", "revisit", "--data", str(toy), "--rerank", "3", "--rerank-more", "3",
+                 "--out", str(out)]) == 8
+    assert "--rerank-more takes 0 or a rank above --rerank (3), found 3" in capsys.readouterr().err
     assert main(["--verify", "--data", str(toy), "--out", str(out)]) == 2
     assert main(["--protocol", "revisit", "--data", str(tmp_path / "none"), "--out", str(out)]) == 4
 
@@ -287,6 +290,39 @@ def test_a_trusted_pose_brings_the_pool_scan_nearest_it_first(toy):
     assert sorted(with_pool.found_near[q].tolist()) == sorted([first, *found[q].tolist()])
     without = rerank_by_registration(scans, setting, found, k=3)
     assert int(without.found_near[q][0]) == ahead
+
+
+def test_more_candidates_are_registered_only_where_the_first_k_leave_the_query_unknown(toy, monkeypatch):
+    """The revisit at rank 3, k = 2: the first two (far scans) leave the query unknown, so with
+    more_k = 4 ranks 3-4 are registered too and the revisit comes first; with the revisit at
+    rank 1 the list past k keeps its order. A more_k not above k is refused."""
+    from training.revisit_rerank import rerank_by_registration
+
+    scans = load_scans(toy)
+    runs = [s.run for s in scans]
+    q = runs.index("run01") + 2
+    pos = np.array([s.position for s in scans])
+    d = np.linalg.norm(pos - pos[q], axis=1)
+    near = int(np.flatnonzero((np.array(runs) == "run00") & (d < 2))[0])
+    far = [int(i) for i in np.argsort(-d)[:3]]
+    found = [np.zeros(0, np.int64)] * len(scans)
+    found[q] = np.array([far[0], far[1], near, far[2]])
+    setting = RotationSetting.parse("none")
+    assert rerank_by_registration(scans, setting, found, k=2).found[q][2] == near  # not reached
+    deeper = rerank_by_registration(scans, setting, found, k=2, more_k=4)
+    assert deeper.found[q][0] == near and deeper.localised()[q]
+    settled = list(found)
+    settled[q] = np.array([near, far[0], far[1], far[2]])
+    import registration
+
+    registered = []
+    real = registration.verify_candidates
+    monkeypatch.setattr(registration, "verify_candidates",
+                        lambda query, clouds, cfg: registered.append(len(clouds)) or real(query, clouds, cfg))
+    kept = rerank_by_registration(scans, setting, settled, k=2, more_k=4)
+    assert registered == [2] and kept.found[q][2:].tolist() == [far[1], far[2]]
+    with pytest.raises(ValueError, match="above k"):
+        rerank_by_registration(scans, setting, found, k=2, more_k=2)
 
 
 def test_order_near_pose_sorts_by_distance_and_keeps_ties_in_score_order():
