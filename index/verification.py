@@ -33,8 +33,11 @@ from registration import prepare as prepare_registration
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py). Calibrate a
 # map to replace it by its own fit.
 # Where the top verify_k leave a query unknown, the search's candidates up to this rank are
-# registered too (verify's more_ids; 0: never). See the module's measured figures.
-DEFAULT_VERIFY_MORE_K = 0
+# registered too (verify's more_ids; 0: never). Measured with `python -m training.calibration_eval
+# --more-k 25` on two held-out towns (CHANGELOG): R@1 after verification 84.8 -> 91.6 and
+# 89.9 -> 94.2 (R@25 93.5, 92.5), no new wrong `matched`, every unmapped query still unknown;
+# a query that goes deeper takes about twice the verification time.
+DEFAULT_VERIFY_MORE_K = 25
 # The verified pose looks up the map's entries this close (metres) for one nearer than the candidates.
 NEAR_POSE_RADIUS_M = 10.0
 

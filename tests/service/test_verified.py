@@ -224,6 +224,9 @@ def test_verify_more_k_registers_the_next_candidates_of_an_unknown_scan(kitti_cl
         assert r.json()["answer"]["status"] == "unknown"
         checked[more] = sum(m["check"] is not None for m in r.json()["matches"])
     assert checked == {0: 1, 3: 3}
+    # the server's default (25) reaches every entry of this five-entry map
+    r = client.post("/localize", params={"format": "kitti", "top_k": 5, "verify_k": 1}, content=data, headers=OCTET)
+    assert sum(m["check"] is not None for m in r.json()["matches"]) == 5
     r = client.post("/localize", params={"format": "kitti", "verify_k": 4, "verify_more_k": 3},
                     content=data, headers=OCTET)
     assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_request"
