@@ -21,6 +21,11 @@ only what a rotation about the sensor leaves unchanged:
   pseudo-random choice that a rotation cannot reorder); a rotation can only move points that
   lie within rounding error of a voxel face.
 
+A scan that ground removal leaves with fewer than ``min_points`` (a narrow forward-looking
+sensor on an open road) keeps its highest ground points up to ``min_points`` (the ground cut
+lowered; heights above the plane turn with the cloud too); one with almost nothing above the
+ground, or fewer than ``min_points`` in the range shell, is refused.
+
 ``gravity="known"`` (vehicles; the default) fits the ground as a near-level plane, so the whole
 pipeline is invariant to yaw; ``gravity="unknown"`` (handheld, drones, tilted mounts) looks
 for the largest plane in any orientation and removes it only when it holds at least
@@ -57,6 +62,7 @@ _IRLS_SAMPLE_STEPS = 100  # at most, on the RANSAC sample; it stops when the pla
 _IRLS_FULL_STEPS = 3  # then on all points
 _FADE = 0.5  # metres over which frame weights rise from a cut (crop shell, ground)
 _VOXEL_HALVINGS = 4  # a scan with fewer voxels than n_points is voxelised finer, at most this often
+_MIN_STRUCTURE_SHARE = 0.25  # of min_points: the least a sparse scan must hold above the ground
 _KEY_BITS = 21  # per axis in a packed voxel key
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 
@@ -535,6 +541,47 @@ def _select(voxels: np.ndarray, ranks: np.ndarray, n: int, config: PrepareConfig
     return voxels[np.resize(np.argsort(ranks), n)]
 
 
+def _lower_cut(shell: np.ndarray, above: np.ndarray, cut: np.ndarray | None, n_raw: int,
+               config: PrepareConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A sparse scan: the ``min_points`` points of ``shell`` highest above the ground, and the cut
+    lowered to the last of them; or PointCountError where the scan is hopeless.
+
+    Where ground removal leaves fewer than ``min_points`` (a narrow forward-looking sensor on an
+    open stretch of road sees mostly road), the cut is lowered until ``min_points`` remain
+    (ties at the new cut all kept): the structure above the ground, then the highest ground
+    points (kerbs, verges, the far rim of the road). Nothing changes for a scan that has enough
+    points above the ground, and the descriptor of a scan just below the count stays close to
+    that of one just above (a few ground points more), as its neighbours along the road are
+    prepared. Heights above a plane that turns with the cloud do not depend on its rotation, so
+    the choice does not either (gravity unknown and no plane removed: no cut to lower).
+
+    Refused (PointCountError, naming what is left):
+    - fewer than ``min_points`` points in the range shell at all: the encoder cannot seed on
+      them, however the ground is treated;
+    - fewer than ``min_points // 4`` (:data:`_MIN_STRUCTURE_SHARE`) above the ground: a scan
+      of bare ground says nothing of the place (every open stretch looks alike), and matching
+      it would answer a random one.
+    """
+    where = f"{config.min_range}-{config.crop_radius}" if config.min_range > 0 else f"{config.crop_radius}"
+    hint = "a narrow field of view or a short frame sees little: accumulate frames (0.5-1 s for a Livox)"
+    if len(shell) < config.min_points:
+        raise PointCountError(
+            f"{len(shell)} points left after cropping to {where} m of range (from {n_raw}); "
+            f"the encoder needs at least {config.min_points}; {hint}")
+    floor = int(config.min_points * _MIN_STRUCTURE_SHARE)
+    if cut is None or len(above) < floor:
+        raise PointCountError(
+            f"{len(above)} points left after cropping to {where} m of range and removing the ground "
+            f"(from {n_raw}; {len(shell)} with the ground); the encoder needs at least {config.min_points}, "
+            f"at least {floor} of them above the ground; {hint}")
+    height = shell @ cut[:3] + cut[3]  # above the cut: > 0
+    lowest = np.partition(height, len(height) - config.min_points)[len(height) - config.min_points]
+    keep = height >= lowest
+    lowered = cut.copy()
+    lowered[3] -= lowest  # the last point kept lies on the lowered cut: its frame weight fades from 0
+    return _compact(np.ascontiguousarray(shell), keep, int(keep.sum())), lowered
+
+
 def normalize(points: np.ndarray) -> np.ndarray:
     """Shift to zero mean and scale by the largest radius, so the cloud fits the unit ball.
 
@@ -550,7 +597,10 @@ def prepare(points: np.ndarray, config: PrepareConfig | None = None) -> np.ndarr
 
     Raises:
         ScanValueError: non-finite coordinates or a wrongly shaped array.
-        PointCountError: fewer than ``config.min_points`` points survive cropping and ground removal.
+        PointCountError: fewer than ``config.min_points`` points survive cropping, or fewer than
+            ``config.min_points // 4`` survive ground removal too. A scan with at least that
+            many above the ground, but fewer than ``min_points``, keeps its highest ground
+            points to make up ``min_points`` (:func:`_lower_cut`); the legacy samplers refuse it.
     """
     config = config or PrepareConfig()
     points = np.asarray(points, dtype=np.float64)
@@ -563,13 +613,10 @@ def prepare(points: np.ndarray, config: PrepareConfig | None = None) -> np.ndarr
         return points
     if config.legacy:
         return _legacy_prepare(points, config)
-    kept = _crop_shell(np.ascontiguousarray(points), float(config.min_range), float(config.crop_radius))
-    kept, cut = _ground_split(kept, config) if len(kept) else (kept, None)
+    shell = _crop_shell(np.ascontiguousarray(points), float(config.min_range), float(config.crop_radius))
+    kept, cut = _ground_split(shell, config) if len(shell) >= config.min_points else (shell, None)
     if len(kept) < config.min_points:
-        shell = f"{config.min_range}-{config.crop_radius}" if config.min_range > 0 else f"{config.crop_radius}"
-        raise PointCountError(
-            f"{len(kept)} points left after cropping to {shell} m of range and removing the ground "
-            f"(from {len(points)}); the encoder needs at least {config.min_points}")
+        kept, cut = _lower_cut(shell, kept, cut, len(points), config)
     weights = _frame_weights(kept, np.zeros(4) if cut is None else cut, cut is not None,
                              float(config.min_range), float(config.crop_radius), _FADE)
     frame = cloud_frame(kept, config.gravity, weights)
