@@ -35,7 +35,13 @@ from index.errors import IndexError_
 from index.lock import writer_lock
 from index.manifest import MANIFEST_FILE
 from index.store import MapIndex
-from index.verification import confidence_of, fit_logistic, record_pose, threshold_for_precision
+from index.verification import (
+    DEFAULT_VERIFY_MORE_K,
+    confidence_of,
+    fit_logistic,
+    record_pose,
+    threshold_for_precision,
+)
 from registration import RegCloud, RegistrationConfig, verify_candidates
 
 log = logging.getLogger(__name__)
@@ -44,13 +50,22 @@ UNMAPPED_RADIUS_M = 25.0  # a query with no entry this close is from a place the
 METHODS = ("logistic", "inliers")
 
 
+# Candidates a calibration trial registers: as deep as the service goes for a scan it is unsure
+# of (verify_more_k), so that the threshold holds for the best of that many wrong candidates.
+# Measured: calibrated on 10 but answering from up to 25, seed 21's town answered 3 of 600
+# unmapped queries `matched` (CHANGELOG).
+CALIBRATION_K = max(10, DEFAULT_VERIFY_MORE_K)
+
+
 def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m: float = 5.0,
-              k: int = 10, max_queries: int = 200, gap: int = 50, seed: int = 0,
+              k: int = CALIBRATION_K, max_queries: int = 200, gap: int = 50, seed: int = 0,
               progress: bool = True, method: str = "logistic",
               unmapped_radius_m: float = UNMAPPED_RADIUS_M) -> dict:
     """Calibrate an index in place (its manifest's ``calibration``); returns the summary.
 
     Args:
+        k: candidates each trial registers (default :data:`CALIBRATION_K`, the service's
+            ``verify_more_k``: set it to the deepest the answers will go).
         method: ``logistic`` (the feature model, default) or ``inliers`` (the earlier
             one-feature fit, kept for comparison).
         unmapped_radius_m: the held-out-place trials leave out every entry this close.

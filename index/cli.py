@@ -128,7 +128,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="precision of 'matched' answers the threshold is set for (default 0.99)")
     c.add_argument("--radius", type=float, default=5.0, help="a right answer is within this many metres (default 5)")
     c.add_argument("--queries", type=int, default=200, help="map entries used as queries (default 200)")
-    c.add_argument("-k", type=int, default=10, help="candidates verified per query (default 10)")
+    c.add_argument("-k", type=int, default=25, help="candidates each trial verifies: the deepest answers go "
+                   "(default 25, the service's verify_more_k)")
     c.add_argument("--method", choices=("logistic", "inliers"), default="logistic",
                    help="logistic: a model over registration features, with held-out-place trials (default); "
                         "inliers: the earlier logistic of the inlier count")

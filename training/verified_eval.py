@@ -275,7 +275,9 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
 
             for method in calibration_methods:
                 try:
-                    calibration = calibrate(where, max_queries=calibration_queries, k=k, radius_m=radius,
+                    # the trials as deep as the answers go (index.calibrate.CALIBRATION_K)
+                    calibration = calibrate(where, max_queries=calibration_queries, k=max(k, more_k),
+                                            radius_m=radius,
                                             progress=progress, seed=seed, method=method,
                                             unmapped_radius_m=unmapped_radius)
                 except IndexError_ as e:
