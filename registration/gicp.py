@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from registration import kernels
 from registration.features import RegCloud
+from registration.nearest import cell_grid
 
 # small_gicp's constants (GICP covariance regularisation, LM schedule, convergence)
 PLANE_EPS = 1e-3
@@ -117,13 +117,12 @@ def _target_grid(cloud: RegCloud, bound: float):
     if key in cloud._cache:
         return cloud._cache[key]
     pts = np.ascontiguousarray(cloud.points, dtype=np.float64)
-    lo = pts.min(axis=0)
     cell = 0.5 * float(bound) * (1.0 + 1e-6)
-    dims = np.floor((pts.max(axis=0) - lo) / cell).astype(np.int64) + 1
-    if float(np.prod(dims.astype(np.float64))) > _MAX_CELLS:
+    cells = cell_grid(pts, cell, _MAX_CELLS)
+    if cells is None:
         grid = None
     else:
-        order, start = kernels.grid_index(pts, lo, cell, dims)
+        order, start, lo, dims = cells
         normals = np.asarray(cloud.normals, dtype=np.float64)
         grid = (np.ascontiguousarray(pts[order]), np.ascontiguousarray(normals[order]), order,
                 start, lo, cell, dims)
@@ -137,11 +136,10 @@ def _by_cell(cloud: RegCloud, cell: float) -> tuple[np.ndarray, np.ndarray]:
     neighbouring target cells and the pass stays in cache (measured: half the time of the
     stored voxel order, which is a hash's)."""
     pts = np.ascontiguousarray(cloud.points, dtype=np.float64)
-    lo = pts.min(axis=0)
-    dims = np.floor((pts.max(axis=0) - lo) / cell).astype(np.int64) + 1
-    if float(np.prod(dims.astype(np.float64))) > _MAX_CELLS:
+    cells = cell_grid(pts, cell, _MAX_CELLS)
+    if cells is None:
         return pts, np.ascontiguousarray(cloud.normals, dtype=np.float64)
-    order, _ = kernels.grid_index(pts, lo, cell, dims)
+    order = cells[0]
     return np.ascontiguousarray(pts[order]), np.asarray(cloud.normals, dtype=np.float64)[order]
 
 

@@ -20,6 +20,18 @@ from registration.features import RegCloud
 _MAX_CELLS = 4_000_000
 
 
+def cell_grid(points: np.ndarray, cell: float, max_cells: int = _MAX_CELLS):
+    """A dense grid of ``cell``-wide cells over (N, 3) float64 ``points``: ``(order, start,
+    origin, dims)`` of :func:`kernels.grid_index`, or None past ``max_cells`` cells (a huge or
+    unbounded cloud at a fine cell: the caller's fallback)."""
+    lo = points.min(axis=0)
+    dims = np.floor((points.max(axis=0) - lo) / cell).astype(np.int64) + 1
+    if float(np.prod(dims.astype(np.float64))) > max_cells:
+        return None
+    order, start = kernels.grid_index(points, lo, cell, dims)
+    return order, start, lo, dims
+
+
 def grid_for(cloud: RegCloud, bound: float):
     """The cloud's cell grid for ``bound`` (cached on it): ``(points float64, order, start,
     origin, cell, dims)`` of :func:`kernels.grid_index`, or None where it would be too big."""
@@ -27,16 +39,11 @@ def grid_for(cloud: RegCloud, bound: float):
     if key in cloud._cache:
         return cloud._cache[key]
     pts = np.ascontiguousarray(cloud.points, dtype=np.float64)
-    lo = pts.min(axis=0)
     # Cells a hair wider than twice the bound (see kernels.grid_nearest): the margin keeps a
     # point just inside the bound in a visited cell however the divisions round.
     cell = 2.0 * float(bound) * (1.0 + 1e-6)
-    dims = np.floor((pts.max(axis=0) - lo) / cell).astype(np.int64) + 1
-    if float(np.prod(dims.astype(np.float64))) > _MAX_CELLS:
-        grid = None
-    else:
-        order, start = kernels.grid_index(pts, lo, cell, dims)
-        grid = (pts, order, start, lo, cell, dims)
+    cells = cell_grid(pts, cell)
+    grid = None if cells is None else (pts, cells[0], cells[1], cells[2], cell, cells[3])
     cloud._cache[key] = grid
     return grid
 

@@ -235,11 +235,9 @@ def test_verify_groups_map_one_profile_or_each_profile_apart():
                                                         ("g", "hdl64e"), ("g", "livox")]
 
 
-def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_first(toy):
-    """A list whose true match sits at rank 3 behind two far-away scans: registration puts it
-    first; the ranks beyond k keep their order; a bad k is refused."""
-    from training.revisit_rerank import rerank_by_registration
-
+def _revisit_behind_far_scans(toy):
+    """(scans, query q, positions, its revisit, three far scans, lists): q's list holds the
+    revisit at rank 3 behind two of the far scans, the third far one at rank 4."""
     scans = load_scans(toy)
     runs = [s.run for s in scans]
     q = runs.index("run01") + 2  # run01, x = 9: run00's scans at x = 8 lie 1 m away
@@ -249,6 +247,15 @@ def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_fi
     far = [int(i) for i in np.argsort(-d)[:3]]
     found = [np.zeros(0, np.int64)] * len(scans)
     found[q] = np.array([far[0], far[1], near, far[2]])
+    return scans, q, pos, near, far, found
+
+
+def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_first(toy):
+    """A list whose true match sits at rank 3 behind two far-away scans: registration puts it
+    first; the ranks beyond k keep their order; a bad k is refused."""
+    from training.revisit_rerank import rerank_by_registration
+
+    scans, q, pos, near, far, found = _revisit_behind_far_scans(toy)
     setting = RotationSetting.parse("yaw:180")
     rr = rerank_by_registration(scans, setting, found, k=3)
     out, top1 = rr.found, rr.top1_distance
@@ -298,15 +305,7 @@ def test_more_candidates_are_registered_only_where_the_first_k_leave_the_query_u
     rank 1 the list past k keeps its order. A more_k not above k is refused."""
     from training.revisit_rerank import rerank_by_registration
 
-    scans = load_scans(toy)
-    runs = [s.run for s in scans]
-    q = runs.index("run01") + 2
-    pos = np.array([s.position for s in scans])
-    d = np.linalg.norm(pos - pos[q], axis=1)
-    near = int(np.flatnonzero((np.array(runs) == "run00") & (d < 2))[0])
-    far = [int(i) for i in np.argsort(-d)[:3]]
-    found = [np.zeros(0, np.int64)] * len(scans)
-    found[q] = np.array([far[0], far[1], near, far[2]])
+    scans, q, _, near, far, found = _revisit_behind_far_scans(toy)
     setting = RotationSetting.parse("none")
     assert rerank_by_registration(scans, setting, found, k=2).found[q][2] == near  # not reached
     deeper = rerank_by_registration(scans, setting, found, k=2, more_k=4)
