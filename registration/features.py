@@ -6,7 +6,7 @@ them (see :meth:`RegCloud.to_compact`).
 
 FPFH (Rusu et al., ICRA 2009) follows Open3D's definition (pair features, 3 x 11 bins, the
 1/d^2-weighted neighbour sum normalised to 100 per sub-histogram, plus the point's own SPFH),
-vectorised over fixed-size neighbour lists from one scipy k-d tree query. It depends only on
+accumulated over the unordered pairs within a radius (:func:`registration.grid.radius_pairs`). It depends only on
 distances and angles between points and normals, so it is invariant to any rotation and
 translation as long as the normals are oriented the same way in both clouds: they are turned
 towards the sensor origin (the cloud's own frame origin), which rotating a scan about its sensor
@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from registration import kernels
 from registration.errors import RegistrationInputError
+from registration.grid import ParallelMap, radius_pairs, serial_map
 
 FPFH_DIM = 33
 _BINS = 11
@@ -163,7 +164,7 @@ def voxel_downsample(xyz: np.ndarray, voxel: float, *, reference: bool = False) 
 
 def estimate_normals(
     points: np.ndarray, pairs: np.ndarray, radius: float, min_neighbours: int = 5,
-    *, reference: bool = False,
+    *, reference: bool = False, parallel_map: ParallelMap = serial_map,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """PCA normals of radius neighbourhoods, turned towards the origin (the sensor).
 
@@ -180,6 +181,8 @@ def estimate_normals(
         pairs: (P, 2) unordered index pairs within at least ``radius``.
         radius: neighbourhood radius in metres.
         min_neighbours: points with fewer neighbours get no reliable normal.
+        parallel_map: runs the decompositions as two halves of the points (the same bits
+            on one thread or two).
 
     Returns:
         (normals (N, 3), planarity (N,), neighbour counts (N,)): planarity is
@@ -198,7 +201,10 @@ def estimate_normals(
         normals = np.ascontiguousarray(evecs[:, :, 0])
     else:
         cnt, mean, m2 = kernels.neighbour_moments(points, pairs, float(radius))
-        evals, normals = kernels.moments_eigh(mean, m2)
+        evals = np.empty((n, 3))
+        normals = np.empty((n, 3))
+        parallel_map(lambda r: kernels.moments_eigh_rows(mean, m2, r[0], r[1], evals, normals),
+                     [(0, n // 2), (n // 2, n)])
     # A lone point or a pair has no plane: its eigenvectors are arbitrary, so rotating the cloud
     # would change them. Give it the direction to the sensor instead, which rotates with it.
     degenerate = (cnt < 3) | (evals[:, 1] <= 1e-9 * np.maximum(evals[:, 2], 1e-300))
@@ -279,12 +285,13 @@ def _pair_features(ps: np.ndarray, ns: np.ndarray, pt: np.ndarray, nt: np.ndarra
 def compute_fpfh(
     points: np.ndarray,
     normals: np.ndarray,
-    tree: cKDTree,
+    tree: cKDTree | None,
     radius: float,
     query: np.ndarray | None = None,
     pairs: np.ndarray | None = None,
     *,
     reference: bool = False,
+    parallel_map: ParallelMap = serial_map,
 ) -> np.ndarray:
     """FPFH descriptors (Open3D's definition) of ``points[query]`` (all points by default).
 
@@ -295,12 +302,16 @@ def compute_fpfh(
     Args:
         points: (N, 3) float64, voxel-downsampled.
         normals: (N, 3) unit normals.
-        tree: a cKDTree over ``points``.
+        tree: a cKDTree over ``points``, or None (only used to find ``pairs`` when not given;
+            None finds them by :func:`registration.grid.radius_pairs`).
         radius: neighbourhood radius in metres (SPFH and FPFH alike, as Open3D).
         query: optional indices of the points to describe (distinct).
-        pairs: optional precomputed ``tree.query_pairs(radius, output_type="ndarray")``.
+        pairs: optional precomputed unordered pairs within ``radius``.
         reference: the numpy form (bincounts and a sparse product) instead of the compiled
             loops of :mod:`registration.kernels`; the two are tested equal.
+        parallel_map: runs the SPFH's pair features as two halves of the pairs, then its
+            sums as two halves of the points (:func:`kernels.pair_bins`,
+            :func:`kernels.spfh_scatter`): the same bits on one thread or two.
 
     Returns:
         (len(query), 33) float32.
@@ -308,10 +319,19 @@ def compute_fpfh(
     n = len(points)
     query = np.arange(n) if query is None else np.asarray(query)
     if pairs is None:
-        pairs = tree.query_pairs(radius, output_type="ndarray")
+        pairs = (radius_pairs(np.ascontiguousarray(points, dtype=np.float64), radius)
+                 if tree is None else tree.query_pairs(radius, output_type="ndarray"))
     if not reference:
         pts = np.ascontiguousarray(points, dtype=np.float64)
-        table = kernels.spfh(pts, np.ascontiguousarray(normals, dtype=np.float64), pairs)
+        nrm = np.ascontiguousarray(normals, dtype=np.float64)
+        n_pairs = len(pairs)
+        bins = np.empty((n_pairs, 3), np.int8)
+        parallel_map(lambda r: kernels.pair_bins(pts, nrm, pairs, r[0], r[1], bins),
+                     [(0, n_pairs // 2), (n_pairs // 2, n_pairs)])
+        counts = kernels.pair_counts(pairs, n)
+        table = np.zeros((n, FPFH_DIM))
+        parallel_map(lambda r: kernels.spfh_scatter(pairs, bins, counts, r[0], r[1], table),
+                     [(0, n // 2), (n // 2, n)])
         rows = np.full(n, -1, dtype=np.int64)
         rows[query] = np.arange(len(query))
         return kernels.fpfh(pts, pairs, table, rows, query.astype(np.int64)).astype(np.float32)
@@ -400,6 +420,7 @@ def prepare_for_registration(
     max_keypoints: int = 1000,
     level_min_tilt: float | None = None,
     on_points: Callable[[np.ndarray], None] | None = None,
+    parallel_map: ParallelMap = serial_map,
 ) -> RegCloud:
     """Downsample a cloud and compute its normals and FPFH keypoint descriptors, once.
 
@@ -426,6 +447,9 @@ def prepare_for_registration(
         on_points: called with the cloud's final (N, 3) float32 points (``RegCloud.points``)
             just before the FPFH, the longest compiled step (no GIL): a caller can build other
             structures on them meanwhile (verify_candidates: small_gicp's, which hold the GIL).
+        parallel_map: runs the pair search, the normals' decompositions and the SPFH in two
+            halves each (on two threads in :func:`registration.verify_candidates` with two
+            workers); the cloud is the same to the bit however they run (tested).
 
     Returns:
         A :class:`RegCloud`.
@@ -460,11 +484,10 @@ def prepare_for_registration(
         raise RegistrationInputError(
             f"cloud: {len(down)} occupied {voxel} m voxels, registration needs at least {_MIN_POINTS}"
         )
-    tree = cKDTree(down)
     radius = 3.0 * voxel if feature_radius is None else feature_radius
     nrad = 2.0 * voxel if normal_radius is None else normal_radius
-    pairs = tree.query_pairs(max(radius, nrad), output_type="ndarray")
-    normals, planarity, _ = estimate_normals(down, pairs, nrad)
+    pairs = radius_pairs(down, max(radius, nrad), parallel_map=parallel_map)
+    normals, planarity, _ = estimate_normals(down, pairs, nrad, parallel_map=parallel_map)
     usable = np.isfinite(planarity)
     if usable.sum() < 3:
         raise RegistrationInputError(
@@ -480,7 +503,8 @@ def prepare_for_registration(
     points32 = (down if level is None else down @ level).astype(np.float32)
     if on_points is not None:
         on_points(points32)
-    feats = compute_fpfh(down, normals, tree, radius, query=kp, pairs=pairs)
+    feats = compute_fpfh(down, normals, None, radius, query=kp, pairs=pairs,
+                         parallel_map=parallel_map)
     if level is not None:
         normals = normals @ level
     cloud = RegCloud(

@@ -35,7 +35,7 @@ import numba
 import numpy as np
 
 from registration.features import RegCloud
-from registration.nearest import cell_grid
+from registration.grid import cell_grid
 
 # small_gicp's constants (GICP covariance regularisation, LM schedule, convergence)
 PLANE_EPS = 1e-3

@@ -82,14 +82,36 @@ def _bin(value, lo, hi):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def spfh(points, normals, pairs):  # pragma: no cover - compiled
-    """Each point's SPFH (N, 33): Open3D's pair features, binned into both ends of each pair."""
+    """Each point's SPFH (N, 33): Open3D's pair features, binned into both ends of each pair.
+
+    The serial composition of :func:`pair_bins` and :func:`spfh_scatter` (what
+    :func:`registration.features.compute_fpfh` runs in two halves where it has two threads);
+    every row sums its pairs in pair order either way, so the two give the same bits."""
     n = points.shape[0]
+    bins = np.empty((pairs.shape[0], 3), np.int8)
+    pair_bins(points, normals, pairs, 0, pairs.shape[0], bins)
+    out = np.zeros((n, DIM))
+    spfh_scatter(pairs, bins, pair_counts(pairs, n), 0, n, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_counts(pairs, n):  # pragma: no cover - compiled
+    """How many pairs each of ``n`` points is an end of, as float64 (the SPFH's weights)."""
     counts = np.zeros(n)
     for p in range(pairs.shape[0]):
         counts[pairs[p, 0]] += 1.0
         counts[pairs[p, 1]] += 1.0
-    out = np.zeros((n, DIM))
-    for p in range(pairs.shape[0]):
+    return counts
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_bins(points, normals, pairs, p0, p1, bins):  # pragma: no cover - compiled
+    """Open3D's pair features (theta, alpha, phi) of ``pairs[p0:p1]``, as their bins in the
+    three 11-bin sub-histograms, written into ``bins[p0:p1]`` (P, 3) int8 (offsets not added).
+    The costly half of the SPFH (a square root, two cross products and an arctangent a pair);
+    pair ranges are independent, so two threads can each take one."""
+    for p in range(p0, p1):
         i = pairs[p, 0]
         j = pairs[p, 1]
         dx = points[j, 0] - points[i, 0]
@@ -130,15 +152,77 @@ def spfh(points, normals, pairs):  # pragma: no cover - compiled
                 if theta > math.pi - 1e-6:
                     theta = -math.pi
                 phi = ph
-        b0 = _bin(theta, -math.pi, math.pi)
-        b1 = _bin(alpha, -1.0, 1.0) + BINS
-        b2 = _bin(phi, -1.0, 1.0) + 2 * BINS
-        for end in (i, j):
-            inc = 100.0 / max(counts[end], 1.0)
-            out[end, b0] += inc
-            out[end, b1] += inc
-            out[end, b2] += inc
-    return out
+        bins[p, 0] = _bin(theta, -math.pi, math.pi)
+        bins[p, 1] = _bin(alpha, -1.0, 1.0)
+        bins[p, 2] = _bin(phi, -1.0, 1.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def spfh_scatter(pairs, bins, counts, lo, hi, out):  # pragma: no cover - compiled
+    """Add each pair's :func:`pair_bins` into the SPFH rows ``out[lo:hi]`` of those of its ends
+    that lie in ``[lo, hi)``, 100 / count a pair. Every pair is read, but only rows in range are
+    written, in pair order: disjoint row ranges can be filled by two threads at once and give
+    the bits of one pass."""
+    for p in range(pairs.shape[0]):
+        b0 = bins[p, 0]
+        b1 = bins[p, 1] + BINS
+        b2 = bins[p, 2] + 2 * BINS
+        for end in (pairs[p, 0], pairs[p, 1]):
+            if lo <= end < hi:
+                inc = 100.0 / max(counts[end], 1.0)
+                out[end, b0] += inc
+                out[end, b1] += inc
+                out[end, b2] += inc
+
+
+@numba.njit(cache=True, nogil=True)
+def grid_pairs(sorted_points, order, start, dims, radius, x0, x1, out):  # pragma: no cover
+    """Every unordered pair of points within ``radius`` (``<=``) whose first cell has x index in
+    ``[x0, x1)``, written as rows ``(i, j)``, ``i < j`` (indices into the unsorted cloud) into
+    ``out`` (C, 2) int64 as far as it holds them; returns how many there are (more than C: call
+    again with a bigger ``out``).
+
+    ``sorted_points`` is the cloud in :func:`grid_index` order (``points[order]``) of a grid of
+    cells at least ``radius`` wide, so every neighbour lies in the 27 cells around a point's
+    own; each pair of cells is visited once (the neighbour cell's flat index not below the
+    cell's) and the points of a cell are contiguous. The caller allocates ``out``: allocated
+    here, two threads' first writes to fresh pages took turns. The order of the rows is fixed
+    by the grid (cells in flat order), so the x ranges of two threads concatenate to one pass.
+    """
+    r2 = radius * radius
+    cap = out.shape[0]
+    m = 0
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    for cx in range(x0, x1):
+        for cy in range(ny):
+            for cz in range(nz):
+                c = (cx * ny + cy) * nz + cz
+                if start[c] == start[c + 1]:
+                    continue
+                for ix in range(max(cx - 1, 0), min(cx + 2, nx)):
+                    for iy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                        base = (ix * ny + iy) * nz
+                        for iz in range(max(cz - 1, 0), min(cz + 2, nz)):
+                            d = base + iz
+                            if d < c:
+                                continue
+                            for si in range(start[c], start[c + 1]):
+                                x = sorted_points[si, 0]
+                                y = sorted_points[si, 1]
+                                z = sorted_points[si, 2]
+                                s0 = si + 1 if d == c else start[d]
+                                for sj in range(s0, start[d + 1]):
+                                    dx = sorted_points[sj, 0] - x
+                                    dy = sorted_points[sj, 1] - y
+                                    dz = sorted_points[sj, 2] - z
+                                    if dx * dx + dy * dy + dz * dz <= r2:
+                                        if m < cap:
+                                            a = order[si]
+                                            b = order[sj]
+                                            out[m, 0] = min(a, b)
+                                            out[m, 1] = max(a, b)
+                                        m += 1
+    return m
 
 
 @numba.njit(cache=True, nogil=True)
@@ -388,19 +472,28 @@ def crop_range(points, min_r2, max_r2):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def moments_eigh(mean, m2):  # pragma: no cover - compiled
     """Per point: the eigenvalues (ascending) of the covariance ``m2 - mean mean^T`` (the
-    :func:`neighbour_moments` layout) and the unit eigenvector of the smallest.
+    :func:`neighbour_moments` layout) and the unit eigenvector of the smallest: (evals (N, 3),
+    evec (N, 3)); :func:`moments_eigh_rows` on all rows."""
+    n = mean.shape[0]
+    evals = np.empty((n, 3))
+    evec = np.empty((n, 3))
+    moments_eigh_rows(mean, m2, 0, n, evals, evec)
+    return evals, evec
+
+
+@numba.njit(cache=True, nogil=True)
+def moments_eigh_rows(mean, m2, lo, hi, evals, evec):  # pragma: no cover - compiled
+    """:func:`moments_eigh` of rows ``[lo, hi)``, written into ``evals`` and ``evec``: rows are
+    independent, so two threads can each take a range.
 
     Cyclic Jacobi rotations on each 3x3 matrix, ~3x faster than ``np.linalg.eigh``'s per-matrix
     LAPACK calls on a scan's few thousand points; eigenvalues agree with LAPACK to ~1e-15 of the
     largest, eigenvectors wherever the two smallest eigenvalues are apart (where they nearly
     tie, as on a pole, the normal is not defined by the data and either answer is arbitrary).
     """
-    n = mean.shape[0]
-    evals = np.empty((n, 3))
-    evec = np.empty((n, 3))
     a = np.empty((3, 3))
     v = np.empty((3, 3))
-    for k in range(n):
+    for k in range(lo, hi):
         a[0, 0] = m2[k, 0] - mean[k, 0] * mean[k, 0]
         a[0, 1] = m2[k, 1] - mean[k, 0] * mean[k, 1]
         a[0, 2] = m2[k, 2] - mean[k, 0] * mean[k, 2]
@@ -460,7 +553,6 @@ def moments_eigh(mean, m2):  # pragma: no cover - compiled
         evals[k, 2] = d2
         for r in range(3):
             evec[k, r] = v[r, i0]
-    return evals, evec
 
 
 _VOXEL_INVALID = np.iinfo(np.int64).max

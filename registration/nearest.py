@@ -14,22 +14,7 @@ from scipy.spatial import cKDTree
 
 from registration import kernels
 from registration.features import RegCloud
-
-# A dense grid over a 120 m x 120 m x 30 m scan at 2 m cells is ~54 k cells (0.4 MB of starts);
-# past this many cells (a huge or unbounded cloud at a fine bound) the k-d tree is used instead.
-_MAX_CELLS = 4_000_000
-
-
-def cell_grid(points: np.ndarray, cell: float, max_cells: int = _MAX_CELLS):
-    """A dense grid of ``cell``-wide cells over (N, 3) float64 ``points``: ``(order, start,
-    origin, dims)`` of :func:`kernels.grid_index`, or None past ``max_cells`` cells (a huge or
-    unbounded cloud at a fine cell: the caller's fallback)."""
-    lo = points.min(axis=0)
-    dims = np.floor((points.max(axis=0) - lo) / cell).astype(np.int64) + 1
-    if float(np.prod(dims.astype(np.float64))) > max_cells:
-        return None
-    order, start = kernels.grid_index(points, lo, cell, dims)
-    return order, start, lo, dims
+from registration.grid import cell_grid
 
 
 def grid_for(cloud: RegCloud, bound: float):

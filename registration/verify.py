@@ -26,6 +26,7 @@ from registration.fine_align import (
     prepare_target,
 )
 from registration.global_align import GlobalResult, estimate
+from registration.grid import ParallelMap, serial_map
 from registration.nearest import nearest_within, prepare_nearest
 
 
@@ -158,9 +159,10 @@ class RegistrationResult:
 
 
 def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None, *,
-            on_points: Callable[[np.ndarray], None] | None = None) -> RegCloud:
-    """:func:`prepare_for_registration` with the settings of ``config`` (``on_points``: see
-    there)."""
+            on_points: Callable[[np.ndarray], None] | None = None,
+            parallel_map: ParallelMap = serial_map) -> RegCloud:
+    """:func:`prepare_for_registration` with the settings of ``config`` (``on_points`` and
+    ``parallel_map``: see there)."""
     cfg = config or RegistrationConfig()
     return prepare_for_registration(
         xyz,
@@ -170,11 +172,13 @@ def prepare(xyz: np.ndarray, config: RegistrationConfig | None = None, *,
         max_keypoints=cfg.max_keypoints,
         level_min_tilt=cfg.level_min_tilt,
         on_points=on_points,
+        parallel_map=parallel_map,
     )
 
 
 def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str,
-              on_points: Callable[[np.ndarray], None] | None = None) -> RegCloud:
+              on_points: Callable[[np.ndarray], None] | None = None,
+              parallel_map: ParallelMap = serial_map) -> RegCloud:
     if isinstance(x, RegCloud):
         if len(x.keypoints) < 3 or len(x) < 3:
             raise RegistrationInputError(
@@ -182,7 +186,7 @@ def _as_cloud(x: np.ndarray | RegCloud, cfg: RegistrationConfig, what: str,
             )
         return x
     try:
-        return prepare(x, cfg, on_points=on_points)
+        return prepare(x, cfg, on_points=on_points, parallel_map=parallel_map)
     except RegistrationInputError as e:
         raise RegistrationInputError(f"{what}: {e}") from None
 
@@ -348,7 +352,8 @@ def verify_candidates(
         if submit is not None and raw_query and candidates and _uses_small_gicp(cfg):
             def on_points(points: np.ndarray) -> None:
                 gicp_future.append(submit(gicp_structures, points, GICP_NEIGHBOURS))
-        q = _as_cloud(query, cfg, "query", on_points)
+        # With two workers the query's pair search, normals and SPFH run in halves side by side.
+        q = _as_cloud(query, cfg, "query", on_points, parallel_map=run)
         prep_ms = (time.perf_counter() - t0) * 1e3
         if not candidates:
             return []
