@@ -325,13 +325,31 @@ def heading_difference_deg(a: float, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.abs(np.angle(np.exp(1j * (np.asarray(b) - a)))))
 
 
+def view_deg(profile: str) -> float:
+    """The horizontal field of view of a sensor profile label, degrees: the cone of a
+    forward-looking (rosette) simulator profile such as ``livox`` (70.4), 360 for the
+    spinning ones and for labels the simulator does not know (real data: no constraint)."""
+    from sim.sensors import profile as sim_profile
+
+    try:
+        prof = sim_profile(profile)
+    except Exception:  # noqa: BLE001 - any unknown label: a sensor that sees all round
+        return 360.0
+    return float(prof.fov) if prof.pattern == "rosette" else 360.0
+
+
 @dataclass
 class RevisitTruth:
-    """Ground truth of one radius: each query's true matches and whether it is opposite."""
+    """Ground truth of one radius: each query's true matches, whether it is opposite, and
+    whether its sensor could see what a true match saw."""
 
     radius: float
     true: list[np.ndarray]  # indices of candidates within radius
     opposite: np.ndarray  # (n,) bool: has a revisit and every true match faces > 135 deg away
+    # (n,) bool: has a true match facing less than the sensor's field of view away, so the two
+    # views share directions. Always so for a 360-degree sensor; a forward-looking one whose
+    # only revisits face across or against it has nothing in common to recognise.
+    in_view: np.ndarray | None = None
 
     @property
     def has_revisit(self) -> np.ndarray:
@@ -339,16 +357,21 @@ class RevisitTruth:
 
 
 def revisit_truth(positions: np.ndarray, headings: np.ndarray, candidates: Sequence[np.ndarray],
-                  radius: float) -> RevisitTruth:
-    """True matches (candidates within ``radius`` m, 3D) and the opposite-direction flags."""
+                  radius: float, views: np.ndarray | None = None) -> RevisitTruth:
+    """True matches (candidates within ``radius`` m, 3D), the opposite-direction flags and,
+    with ``views`` (each query's horizontal field of view in degrees, :func:`view_deg`; 360
+    everywhere by default), the in-view flags."""
     pos = np.asarray(positions, np.float64)
-    true, opposite = [], []
+    view = np.full(len(pos), 360.0) if views is None else np.asarray(views, np.float64)
+    true, opposite, in_view = [], [], []
     for i, cand in enumerate(candidates):
         d = np.linalg.norm(pos[cand] - pos[i], axis=1) if len(cand) else np.zeros(0)
         t = cand[d <= radius]
         true.append(t)
-        opposite.append(bool(len(t)) and bool((heading_difference_deg(headings[i], headings[t]) > OPPOSITE_DEG).all()))
-    return RevisitTruth(radius, true, np.array(opposite, bool))
+        turn = heading_difference_deg(headings[i], headings[t])
+        opposite.append(bool(len(t)) and bool((turn > OPPOSITE_DEG).all()))
+        in_view.append(bool(len(t)) and (view[i] >= 360.0 or bool((turn < view[i]).any())))
+    return RevisitTruth(radius, true, np.array(opposite, bool), np.array(in_view, bool))
 
 
 def precision_recall(distance: np.ndarray, correct: np.ndarray, n_positive: int) -> dict:
@@ -427,6 +450,7 @@ def score_revisits(found: Sequence[np.ndarray], distance: np.ndarray, truth: Rev
         "n_candidates_queries": int(answered.sum()),  # answered queries, revisits or not (PR negatives)
         "opposite": recalls(has & truth.opposite),
         "not_opposite": recalls(has & ~truth.opposite),
+        "in_view": recalls(has & (truth.has_revisit if truth.in_view is None else truth.in_view)),
     }
 
 
@@ -487,7 +511,9 @@ def revisit_data(name: str, scans: list[Scan], gap: float = DEFAULT_GAP_S, modes
     candidates = candidate_sets(scans, gap, modes, cross_sensor)
     pos = np.array([s.position for s in scans])
     head = np.array([s.heading for s in scans])
-    truths = {float(r): revisit_truth(pos, head, candidates, float(r)) for r in radii}
+    view_of = {p: view_deg(p) for p in {s.profile for s in scans}}
+    views = np.array([view_of[s.profile] for s in scans])
+    truths = {float(r): revisit_truth(pos, head, candidates, float(r), views) for r in radii}
     if not any(t.has_revisit.any() for t in truths.values()):
         raise DatasetError(f"{name}: none of {len(scans)} scans has a revisit within {max(radii)} m among its "
                            f"candidates (gap {gap} s, modes {','.join(modes)}); expected sequences that return "
@@ -570,6 +596,8 @@ def summary(data: RevisitData) -> dict:
     for r, t in data.truths.items():
         out[f"revisits_{r:g}m"] = int(t.has_revisit.sum())
         out[f"opposite_{r:g}m"] = int(t.opposite.sum())
+        if t.in_view is not None and not t.in_view[t.has_revisit].all():
+            out[f"in_view_{r:g}m"] = int(t.in_view.sum())
     return out
 
 
@@ -581,7 +609,9 @@ def markdown(results: dict) -> str:
     lines = ["# Revisit protocol: raw scans", ""]
     p = results.get("protocol", {})
     lines.append(f"Candidates: {', '.join(p.get('modes', []))}; gap {p.get('gap_s')} s; "
-                 f"hit within R metres (3D); opposite = every true match faces > {OPPOSITE_DEG:g} deg away. "
+                 f"hit within R metres (3D); opposite = every true match faces > {OPPOSITE_DEG:g} deg away; "
+                 "in view = a true match faces less than the sensor's horizontal field of view away (all of "
+                 "a 360-degree sensor's revisits; a forward-looking one sees nothing of the others). "
                  "F1max: accept the top-1 when its descriptor distance is below a threshold.")
     lines.append("")
     for name, ds in results.get("datasets", {}).items():
@@ -591,15 +621,18 @@ def markdown(results: dict) -> str:
                      + ", ".join(f"{k} {v}" for k, v in ds["summary"].items() if k.startswith(("revisits", "opposite"))))
         lines.append("")
         lines.append("| profile | model | rotation | R m | queries | R@1 | R@5 | R@25 | F1max | localised | opposite n "
-                     "| opp. R@1 | opp. R@25 | opp. localised |")
-        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                     "| opp. R@1 | opp. R@25 | opp. localised | in view n | in-view R@1 | in-view localised |")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for row in ds["rows"]:
             for r, f in row["radii"].items():
                 o = f["opposite"]
+                v = f.get("in_view", {"n_queries": f["n_queries"], "recall_at_1": f["recall_at_1"],
+                                      "localised_at_1": f.get("localised_at_1")})  # older results
                 lines.append(f"| {row['profile']} | {row['model']} | {row['rotation']} | {r} | {f['n_queries']} | "
                              f"{_cell(f['recall_at_1'])} | {_cell(f['recall_at_5'])} | {_cell(f['recall_at_25'])} | "
                              f"{f['f1max']:.3f} | {_cell(f.get('localised_at_1'))} | {o['n_queries']} | "
-                             f"{_cell(o['recall_at_1'])} | {_cell(o['recall_at_25'])} | {_cell(o.get('localised_at_1'))} |")
+                             f"{_cell(o['recall_at_1'])} | {_cell(o['recall_at_25'])} | {_cell(o.get('localised_at_1'))} | "
+                             f"{v['n_queries']} | {_cell(v['recall_at_1'])} | {_cell(v.get('localised_at_1'))} |")
         if any("localised_at_1" in f for row in ds["rows"] for f in row["radii"].values()):
             from training.revisit_rerank import LOCALISED_DEG, LOCALISED_M
 
