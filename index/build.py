@@ -32,6 +32,7 @@ from index.errors import IndexError_, IndexMismatchError
 from index.lock import writer_lock
 from index.manifest import write_manifest
 from index.records import SubmapRecord
+from index.registration_settings import settings_of
 from index.sources import MapItem, read_source
 from index.store import MapIndex, write_index_dir
 from model.errors import PointCountError
@@ -76,7 +77,8 @@ def work_dir_for(out_dir: Path) -> Path:
 def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, *, kind: str = "auto",
                 batch_size: int = 16, workers: int = 2, progress: bool = True, fmt: str | None = None,
                 prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None,
-                encode: Callable[..., tuple[np.ndarray, list[StoredCloud | None], dict]] | None = None) -> dict:
+                encode: Callable[..., tuple[np.ndarray, list[StoredCloud | None], dict]] | None = None,
+                registration_config: RegistrationConfig | None = None) -> dict:
     """Encode every scan of ``map_dir`` and write a complete index to ``out_dir``.
 
     Args:
@@ -94,6 +96,10 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         encode: what encodes the items, with the signature and result of :func:`encode_items`
             (the default); ``index.distributed`` plugs its Ray encoder in here, so listing the
             map, the work directory, the FAISS index and the atomic commit stay this function's.
+        registration_config: how the entries' registration clouds are prepared (default:
+            ``RegistrationConfig()``, 60 m; ``index.registration_settings.registration_config_for_sensor``
+            gives a sensor's, as ``rpr-index build --sensor`` does). Its cloud settings go into the
+            manifest's ``registration``, and queries are prepared with them.
 
     Returns:
         A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput,
@@ -105,11 +111,13 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         out_dir = Path(out_dir)
         layout, items, drive = read_source(map_dir, fmt, drive_options, scan_dir_for(out_dir))
         prepare_config = prepare_config or PrepareConfig()
+        registration_config = registration_config or RegistrationConfig()
         chosen, reason = kinds.choose_kind(kind, len(items))
         log.info("index kind %s (%s)", chosen, reason)
         descriptors, stored, stats = (encode or encode_items)(
             items, encoder, work_dir_for(out_dir), batch_size=batch_size, workers=workers,
-            progress=progress, prepare_config=prepare_config, resume=resume)
+            progress=progress, prepare_config=prepare_config, resume=resume,
+            registration_config=registration_config)
         items = kept_items(items, stats, map_dir)
         ids = np.arange(len(items), dtype=np.int64)
         clouds = CloudWriter()
@@ -122,7 +130,7 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
                            next_id=len(items), sources=[str(Path(map_dir).resolve())],
                            preprocess=prepare_config.to_dict(), kind_requested=kind, clouds=clouds,
-                           drives=[drive] if drive else None)
+                           drives=[drive] if drive else None, registration=settings_of(registration_config))
         shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
         shutil.rmtree(scan_dir_for(out_dir), ignore_errors=True)
         wall = time.perf_counter() - t0
@@ -133,11 +141,16 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
 
 def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLike, *, batch_size: int = 16,
                  workers: int = 2, progress: bool = True, fmt: str | None = None,
-                 prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None) -> dict:
+                 prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None,
+                 registration_config: RegistrationConfig | None = None) -> dict:
     """Append the scans of ``more_dir`` to an existing index (new ids follow the largest ever used).
 
     Scans whose source file is already in the index are skipped. The index must have been
-    built with the same encoder weights (IndexMismatchError otherwise).
+    built with the same encoder weights (IndexMismatchError otherwise). The new entries'
+    registration clouds are prepared as the index's own were (its manifest's ``registration``;
+    an index built before that was recorded: the 60 m defaults of the time);
+    ``registration_config``, where given, must agree with them (IndexMismatchError otherwise:
+    one map's entries and its queries share one preparation).
     """
     with writer_lock(index_dir, "add"):
         index_dir = Path(index_dir)
@@ -146,6 +159,14 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
         try:
             manifest = current.manifest
             prepare_config = prepare_config or PrepareConfig(**manifest.get("preprocess", {}))
+            stored_registration = current.registration_config
+            if registration_config is not None and settings_of(registration_config) != settings_of(stored_registration):
+                raise IndexMismatchError(
+                    f"{index_dir}: its entries' registration clouds were prepared with "
+                    f"{settings_of(stored_registration)}, the scans to add would be with "
+                    f"{settings_of(registration_config)}; add them without other registration "
+                    "settings, or rebuild the index with the new ones")
+            registration_config = stored_registration
             records = current.records()
             index = current.faiss_index
             clouds = _copy_clouds(index_dir, {r.id for r in records})
@@ -158,7 +179,8 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
             log.info("skipping %d scans already in the index", len(items) - len(fresh))
         descriptors, stored, stats = encode_items(fresh, encoder, work_dir_for(index_dir), batch_size=batch_size,
                                                   workers=workers, progress=progress,
-                                                  prepare_config=prepare_config, resume=resume)
+                                                  prepare_config=prepare_config, resume=resume,
+                                                  registration_config=registration_config)
         present = len(items) - len(fresh)
         fresh = kept_items(fresh, stats, more_dir) if fresh else fresh
         next_id = int(manifest.get("next_id", max((r.id for r in records), default=-1) + 1))
@@ -186,7 +208,8 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
                                sources=manifest.get("sources", []) + [str(Path(more_dir).resolve())],
                                preprocess=prepare_config.to_dict(),
                                kind_requested=manifest.get("kind_requested"), clouds=clouds,
-                               drives=manifest.get("drives", []) + ([drive] if drive else []))
+                               drives=manifest.get("drives", []) + ([drive] if drive else []),
+                               registration=settings_of(registration_config))
         shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
         shutil.rmtree(scan_dir_for(index_dir), ignore_errors=True)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
@@ -206,6 +229,8 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
         current = MapIndex.open(index_dir, expected_spec=None, mmap=False)
         try:
             manifest = current.manifest
+            # the kept entries' clouds keep their settings (an old index's: now written out)
+            registration = settings_of(current.registration_config)
             records = current.records()
             index = current.faiss_index
         finally:
@@ -239,17 +264,19 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
                                next_id=manifest["next_id"], sources=manifest.get("sources", []),
                                preprocess=manifest.get("preprocess", {}),
                                kind_requested=manifest.get("kind_requested"), clouds=clouds,
-                               drives=manifest.get("drives"))
+                               drives=manifest.get("drives"), registration=registration)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
                 "count": len(kept_records), "kind": kind}
 
 
 def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, batch_size: int = 16,
                  workers: int = 2, progress: bool = True, prepare_config: PrepareConfig | None = None,
-                 resume: bool = True) -> tuple[np.ndarray, list[StoredCloud | None], dict]:
+                 resume: bool = True, registration_config: RegistrationConfig | None = None
+                 ) -> tuple[np.ndarray, list[StoredCloud | None], dict]:
     """Descriptors and registration clouds of ``items`` in their order, encoding only what
     ``work_dir`` does not hold yet. Items too sparse to encode are left out (their keys are in
-    ``stats["too_sparse"]``; :func:`kept_items` filters the list the same way).
+    ``stats["too_sparse"]``; :func:`kept_items` filters the list the same way). The clouds are
+    prepared with ``registration_config`` (default ``RegistrationConfig()``).
 
     Returns:
         ((n, dim) float32 descriptors, the kept items' stored clouds (None where a scan has too
@@ -259,11 +286,12 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
     if batch_size < 1:
         raise ValueError(f"batch_size must be at least 1, got {batch_size}")
     prepare_config = prepare_config or PrepareConfig()
+    registration_config = registration_config or RegistrationConfig()
     spec = encoder.spec
-    done = _load_work(work_dir, encoder, prepare_config) if resume else {}
+    done = _load_work(work_dir, encoder, prepare_config, registration_config) if resume else {}
     if not resume:
         shutil.rmtree(work_dir, ignore_errors=True)
-    _init_work(work_dir, encoder, prepare_config)
+    _init_work(work_dir, encoder, prepare_config, registration_config)
     keys = [_resume_key(it) for it in items]
     todo = [(k, it) for k, it in zip(keys, items, strict=True) if k not in done]
     resumed = len(items) - len(todo)
@@ -298,7 +326,7 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
     names = {k: it.key for k, it in todo}
     try:
         batch: list[tuple[str, np.ndarray, StoredCloud | None]] = []
-        for key, (cloud, stored) in _prepared(todo, workers, prepare_config,
+        for key, (cloud, stored) in _prepared(todo, workers, prepare_config, registration_config,
                                               window=max(2 * batch_size, 4 * workers)):
             if cloud is None:  # too sparse: see load_entry
                 skipped.append(names[key])
@@ -328,11 +356,12 @@ def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, 
     return descriptors, stored, stats
 
 
-def _prepared(todo: list[tuple[str, MapItem]], workers: int, config: PrepareConfig, window: int):
+def _prepared(todo: list[tuple[str, MapItem]], workers: int, config: PrepareConfig,
+              registration: RegistrationConfig, window: int):
     """Yield (key, prepared cloud) in order, reading up to ``window`` scans ahead in threads."""
     if workers <= 0:
         for key, item in todo:
-            yield key, load_entry(item, config)
+            yield key, load_entry(item, config, registration=registration)
         return
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rpr-read") as pool:
         pending: deque[tuple[str, Future]] = deque()
@@ -343,7 +372,7 @@ def _prepared(todo: list[tuple[str, MapItem]], workers: int, config: PrepareConf
                     nxt = next(source, None)
                     if nxt is None:
                         break
-                    pending.append((nxt[0], pool.submit(load_entry, nxt[1], config)))
+                    pending.append((nxt[0], pool.submit(load_entry, nxt[1], config, registration=registration)))
                 if not pending:
                     return
                 key, fut = pending.popleft()
@@ -368,12 +397,13 @@ def load_cloud(item: MapItem, config: PrepareConfig) -> np.ndarray:
     return prepare(read_scan(item.path, item.fmt), config)
 
 
-def load_entry(item: MapItem, config: PrepareConfig,
-               data: bytes | None = None) -> tuple[np.ndarray | None, StoredCloud | None]:
+def load_entry(item: MapItem, config: PrepareConfig, data: bytes | None = None, *,
+               registration: RegistrationConfig | None = None) -> tuple[np.ndarray | None, StoredCloud | None]:
     """One scan's network input and its registration cloud (None when too sparse to register).
 
     ``data``: the file's bytes, read elsewhere (a Ray worker gets them from the driver);
-    default: read ``item.path``.
+    default: read ``item.path``. ``registration``: the cloud's settings (default
+    ``RegistrationConfig()``).
 
     A scan with too few points left after preprocessing (a narrow-view sensor facing a wall, a
     keyframe in an open field) gives ``(None, None)``: the build leaves it out and says so,
@@ -385,7 +415,7 @@ def load_entry(item: MapItem, config: PrepareConfig,
     except PointCountError as e:
         log.warning("leaving out %s: %s", item.key, e)
         return None, None
-    return cloud, registration_cloud(points, benchmark_form=item.fmt == "oxford")
+    return cloud, registration_cloud(points, benchmark_form=item.fmt == "oxford", config=registration)
 
 
 def registration_cloud(points: np.ndarray, *, benchmark_form: bool = False,
@@ -422,13 +452,14 @@ def _record(submap_id: int, it: MapItem) -> SubmapRecord:
 
 def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: str, params: dict,
             next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None,
-            clouds: CloudWriter | None = None, drives: list[dict] | None = None) -> dict:
+            clouds: CloudWriter | None = None, drives: list[dict] | None = None,
+            registration: dict | None = None) -> dict:
     staged = staging_dir(target)
     try:
         manifest = write_index_dir(staged, index, records, spec=encoder.spec, encoder_config=encoder.config,
                                    weights_digest=encoder.weights_digest, kind=kind, params=params,
                                    next_id=next_id, sources=sources, preprocess=preprocess,
-                                   kind_requested=kind_requested, clouds=clouds)
+                                   kind_requested=kind_requested, clouds=clouds, registration=registration)
         if drives:  # what the recorded drives were (sensor, poses, keyframes); not part of the index id
             manifest["drives"] = drives
             write_manifest(staged, manifest)
@@ -439,19 +470,22 @@ def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: 
     return manifest
 
 
-def _work_state(encoder: EncoderLike, config: PrepareConfig) -> dict:
+def _work_state(encoder: EncoderLike, config: PrepareConfig, registration: RegistrationConfig) -> dict:
+    # the registration settings too: a resumed build must not mix clouds cropped at two ranges
     return {"weights_digest": encoder.weights_digest, "spec": encoder.spec.to_dict(),
-            "preprocess": config.to_dict()}
+            "preprocess": config.to_dict(), "registration": settings_of(registration)}
 
 
-def _init_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig) -> None:
+def _init_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig,
+               registration: RegistrationConfig) -> None:
     work_dir.mkdir(parents=True, exist_ok=True)
-    (work_dir / "state.json").write_text(json.dumps(_work_state(encoder, config), sort_keys=True))
+    (work_dir / "state.json").write_text(json.dumps(_work_state(encoder, config, registration), sort_keys=True))
 
 
-def _load_work(work_dir: Path, encoder: EncoderLike,
-               config: PrepareConfig) -> dict[str, tuple[np.ndarray, StoredCloud | None]]:
-    """Descriptors saved by an earlier, interrupted run with the same encoder and preprocessing."""
+def _load_work(work_dir: Path, encoder: EncoderLike, config: PrepareConfig,
+               registration: RegistrationConfig) -> dict[str, tuple[np.ndarray, StoredCloud | None]]:
+    """Descriptors saved by an earlier, interrupted run with the same encoder, preprocessing and
+    registration settings."""
     state_file = work_dir / "state.json"
     if not state_file.is_file():
         return {}
@@ -459,8 +493,8 @@ def _load_work(work_dir: Path, encoder: EncoderLike,
         state = json.loads(state_file.read_text())
     except json.JSONDecodeError:
         state = None
-    if state != _work_state(encoder, config):
-        log.info("discarding %s: made with other weights or preprocessing", work_dir)
+    if state != _work_state(encoder, config, registration):
+        log.info("discarding %s: made with other weights, preprocessing or registration settings", work_dir)
         shutil.rmtree(work_dir, ignore_errors=True)
         return {}
     done: dict[str, tuple[np.ndarray, StoredCloud | None]] = {}

@@ -42,7 +42,7 @@ from index.verification import (
     record_pose,
     threshold_for_precision,
 )
-from registration import RegCloud, RegistrationConfig, verify_candidates
+from registration import RegCloud, verify_candidates
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +127,7 @@ def revisit_trials(mi: MapIndex, *, radius_m: float = 5.0, k: int = 10, max_quer
     pool = [r for r in records if mi.cloud(r.id) is not None]
     sample = [pool[i] for i in sorted(rng.choice(len(pool), size=min(max_queries, len(pool)), replace=False))]
     positions = np.array([(r.x, r.y, r.z) for r in records])
-    cfg = RegistrationConfig()
+    cfg = mi.registration_config  # the entries' own settings (their clouds are already prepared)
     out: dict[str, list] = {name: [] for name in ("query", "top1", "top1_score", "top1_correct", "answer",
                                                   "inliers", "fitness", "correct", "mapped")}
 
@@ -197,7 +197,7 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
     if not pool:
         return []
     sample = [pool[i] for i in sorted(rng.choice(len(pool), size=min(max_queries, len(pool)), replace=False))]
-    cfg = RegistrationConfig()
+    cfg = mi.registration_config  # the entries' own settings (their clouds are already prepared)
     trials: list[dict] = []
     from tqdm import tqdm
 

@@ -74,7 +74,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--sensor", default=None, metavar="NAME[:handheld]",
                    help="the LiDAR the scans come from, for their preprocessing (hdl64e, vlp16, hdl32e, "
                         "os1-128, os0-64, livox; ':handheld' for any orientation); default: hdl64e on a "
-                        "vehicle. Queries are prepared the same way (the manifest keeps it)")
+                        "vehicle. Queries are prepared the same way (the manifest keeps it), and registered "
+                        "with the sensor's registration range (livox 100 m, the others 60 m)")
     b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf", "ivfpq"), default="auto",
                    help="auto (default): flat (exact) up to 200k submaps, IVF up to 2M, IVF-PQ with exact "
                         "re-ranking from a memory-mapped float16 copy beyond")
@@ -204,16 +205,19 @@ def _encoder_for_building(args):
 
 def _build(args) -> int:
     from index.build import build_index
+    from index.registration_settings import registration_config_for_sensor
     from model.sensors import prepare_config
 
     config = prepare_config(args.sensor) if args.sensor else None  # ConfigError (exit 8) names the known ones
+    registration = registration_config_for_sensor(args.sensor)  # the profile's registration range
     if args.ray is None and (args.ray_workers is not None or args.ray_retries != 3):
         from model.errors import ConfigError
 
         raise ConfigError("--ray-workers and --ray-retries need --ray auto|ADDRESS")
     options = dict(kind=args.kind, batch_size=args.batch_size, workers=args.workers,
                    progress=not args.no_progress, fmt=args.format, resume=not args.no_resume,
-                   drive_options=_drive_options(args), prepare_config=config)
+                   drive_options=_drive_options(args), prepare_config=config,
+                   registration_config=registration)
     if args.ray is not None:  # only here is Ray imported (index.distributed)
         from index.distributed import EncoderFactory, build_index_on_ray, import_ray
 
@@ -329,6 +333,8 @@ def _info(args) -> int:
         ("bbox min", bbox and " ".join(f"{v:.2f}" for v in bbox["min"])),
         ("bbox max", bbox and " ".join(f"{v:.2f}" for v in bbox["max"])),
         ("runs", ", ".join(f"{k} ({v})" for k, v in info["runs"].items())),
+        ("registration", f"max_range {info['registration']['max_range']} m, voxel {info['registration']['voxel']} m"
+                         + ("" if info["registration"]["recorded"] else " (not recorded: built before; defaults)")),
     ]
     for key, value in rows:
         print(f"{key:<15} {value}")

@@ -56,6 +56,7 @@ from index.errors import IndexMismatchError
 from index.sources import MapItem
 from model.errors import ConfigError, RprError
 from model.preprocess import PrepareConfig
+from registration import RegistrationConfig
 
 log = logging.getLogger(__name__)
 
@@ -144,9 +145,11 @@ def short_passes(n: int, batch_size: int, chunk: int) -> list[list[int]]:
 class _EncodeWorker:
     """A Ray actor: loads the encoder once, prepares and encodes the chunks it is sent."""
 
-    def __init__(self, factory, prepare_config: PrepareConfig):
+    def __init__(self, factory, prepare_config: PrepareConfig,
+                 registration_config: RegistrationConfig | None = None):
         self.encoder = factory()
         self.config = prepare_config
+        self.registration = registration_config  # the stored clouds' settings (None: the defaults)
         self.chunk = getattr(self.encoder, "chunk", None)  # None: one pass per encode call
 
     def ready(self) -> dict:
@@ -159,7 +162,7 @@ class _EncodeWorker:
         kept, skipped = [], []
         for key, item, data in entries:
             try:
-                cloud, stored = load_entry(item, self.config, data)
+                cloud, stored = load_entry(item, self.config, data, registration=self.registration)
             except RprError as e:  # name the file, not "scan bytes"
                 raise type(e)(str(e).replace("scan bytes", str(item.path))) from None
             if cloud is None:
@@ -230,9 +233,9 @@ class RayEncoder:
         self.on_result = None  # called with each chunk's result on the driver (tests use it)
 
     # ------------------------------------------------------------- the actors
-    def _start_actor(self, ray, config: PrepareConfig) -> _Actor:
+    def _start_actor(self, ray, config: PrepareConfig, registration: RegistrationConfig | None = None) -> _Actor:
         cls = ray.remote(num_cpus=self.cpus_per_worker, max_restarts=0, max_task_retries=0)(_EncodeWorker)
-        handle = cls.remote(self.factory, config)
+        handle = cls.remote(self.factory, config, registration)
         return _Actor(handle, handle.ready.remote())
 
     def _worker_count(self, ray) -> int:
@@ -247,7 +250,8 @@ class RayEncoder:
 
     def encode_items(self, items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, batch_size: int = 16,
                      workers: int = 2, progress: bool = True, prepare_config: PrepareConfig | None = None,
-                     resume: bool = True) -> tuple[np.ndarray, list[StoredCloud | None], dict]:
+                     resume: bool = True, registration_config: RegistrationConfig | None = None
+                     ) -> tuple[np.ndarray, list[StoredCloud | None], dict]:
         """:func:`index.build.encode_items` on the cluster (same arguments, same result).
 
         ``workers`` (the local reader threads) is unused: the actors read and prepare.
@@ -260,14 +264,15 @@ class RayEncoder:
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         config = prepare_config or PrepareConfig()
+        registration = registration_config or RegistrationConfig()
         spec = encoder.spec
         # clouds per forward pass: the encoder's chunk, or a whole batch for an encoder without one
         chunk_attr = getattr(encoder, "chunk", None)
         chunk = int(chunk_attr or batch_size)
-        done = _load_work(work_dir, encoder, config) if resume else {}
+        done = _load_work(work_dir, encoder, config, registration) if resume else {}
         if not resume:
             shutil.rmtree(work_dir, ignore_errors=True)
-        _init_work(work_dir, encoder, config)
+        _init_work(work_dir, encoder, config, registration)
         keys = [_resume_key(it) for it in items]
         by_key = dict(zip(keys, items, strict=True))
         todo = [k for k in keys if k not in done]
@@ -285,7 +290,7 @@ class RayEncoder:
         actors: list[_Actor] = []
         try:
             n_actors = min(self._worker_count(ray), len(chunks))  # none when all is resumed
-            actors = [self._start_actor(ray, config) for _ in range(n_actors)]
+            actors = [self._start_actor(ray, config, registration) for _ in range(n_actors)]
             pending: dict[Any, tuple[_Actor, str, Any]] = {}  # ref -> (actor, what, payload)
             for a in actors:
                 pending[a.ready] = (a, "ready", None)
@@ -313,7 +318,7 @@ class RayEncoder:
                         f"Ray workers died {len(self.deaths)} times, more than the {self.retries} tolerated "
                         f"(--ray-retries); last: {self.deaths[-1]}. {bar.n} of {len(items)} submaps are "
                         f"saved in {work_dir}: run the same command to resume")
-                b = self._start_actor(ray, config)
+                b = self._start_actor(ray, config, registration)
                 actors.append(b)
                 pending[b.ready] = (b, "ready", None)
 
@@ -384,7 +389,8 @@ class RayEncoder:
             kept = [k for k in keys if k in done]
             groups = short_passes(len(kept), batch_size, chunk)
             if groups:
-                self._short_passes(ray, actors, config, [[kept[p] for p in g] for g in groups], entries, done)
+                self._short_passes(ray, actors, (config, registration), [[kept[p] for p in g] for g in groups],
+                                   entries, done)
         finally:
             bar.close()
             for a in actors:
@@ -415,13 +421,15 @@ class RayEncoder:
         }
         return descriptors, [done[k][1] for k in kept], stats
 
-    def _short_passes(self, ray, actors, config, groups, entries, done) -> None:
+    def _short_passes(self, ray, actors, configs, groups, entries, done) -> None:
         """Encode the local build's short passes again in passes of their own size (not saved:
-        which passes are short depends on the whole map, so a resumed build works them out anew)."""
+        which passes are short depends on the whole map, so a resumed build works them out anew).
+        ``configs``: the (preprocessing, registration) settings a replacement actor starts with."""
+        config, registration = configs
         while True:  # ends by returning, or by raising once deaths pass self.retries
             live = [a for a in actors if a.ready is None]
             if not live:
-                b = self._start_actor(ray, config)
+                b = self._start_actor(ray, config, registration)
                 actors.append(b)
                 ray.get(b.ready, timeout=self.start_timeout_s)
                 b.ready = None

@@ -1,8 +1,9 @@
 """``manifest.json``: what an index directory holds and what it needs, with file checksums.
 
 The manifest records the descriptor spec, the encoder's config and weights digest, the
-package version, the count, the index kind and parameters, and the sha256 of every other
-file in the directory. Opening an index compares it with the encoder that will query it.
+package version, the count, the index kind and parameters, the settings the entries'
+registration clouds were prepared with (``registration``, :mod:`index.registration_settings`)
+and the sha256 of every other file in the directory. Opening an index compares it with the encoder that will query it.
 """
 
 from __future__ import annotations

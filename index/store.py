@@ -11,7 +11,7 @@ import logging
 import threading
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import faiss
 import numpy as np
@@ -29,8 +29,12 @@ from index.manifest import (
 )
 from index.metadata import METADATA_FILE, MetadataReader, write_metadata
 from index.records import SubmapRecord, bounding_box
+from index.registration_settings import MANIFEST_KEY, manifest_registration, settings_of
 from model.preprocess import PrepareConfig
 from model.spec import DESCRIPTOR_SPEC, DescriptorSpec
+
+if TYPE_CHECKING:
+    from registration import RegistrationConfig
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +53,8 @@ class MapIndex:
         self.faiss_index = faiss_index
         self._meta = meta
         self.spec = DescriptorSpec.from_dict(manifest["spec"])
+        # read once, at open (which checked it first): a malformed entry fails there, not on a query
+        self._registration = manifest_registration(manifest, str(self.index_dir))
         self._clouds = CloudReader(self.index_dir) if CloudReader.present(self.index_dir) else None
         self._browser: MapBrowser | None = None  # opened on first use: most clients never list the map
         self._browser_lock = threading.Lock()
@@ -69,11 +75,13 @@ class MapIndex:
 
         Raises:
             IndexMismatchError: the manifest disagrees with the expected spec or weights.
-            IndexCorruptError: files are missing, fail their checksums, or disagree with each other.
+            IndexCorruptError: files are missing, fail their checksums, or disagree with each other,
+                or the manifest's registration settings are malformed.
         """
         index_dir = Path(index_dir)
         manifest = read_manifest(index_dir)
         check_compatible(manifest, expected_spec, expected_weights_digest, str(index_dir))
+        manifest_registration(manifest, str(index_dir))  # a malformed entry: refused before any file opens
         if verify:
             problems = verify_checksums(index_dir, manifest)
             if problems:
@@ -121,6 +129,13 @@ class MapIndex:
     def prepare_config(self) -> PrepareConfig:
         """The preprocessing the map's scans went through; queries must go through the same."""
         return PrepareConfig(**self.manifest.get("preprocess", {}))
+
+    @property
+    def registration_config(self) -> RegistrationConfig:
+        """The registration settings the map's stored clouds were prepared with (the manifest's
+        ``registration``; an index built before it was recorded: the 60 m defaults of the time).
+        A query must be prepared with the same (:func:`index.verification.prepare_query`)."""
+        return self._registration
 
     @property
     def calibration(self) -> dict | None:
@@ -246,6 +261,8 @@ class MapIndex:
             "bbox": bbox,
             "runs": runs,
             "sources": m.get("sources", []),
+            # the settings of the stored clouds; "recorded": False for an index built before them
+            "registration": {**settings_of(self._registration), "recorded": MANIFEST_KEY in m},
         }
 
 
@@ -276,15 +293,22 @@ def _read_faiss(path: Path, mmap: bool, kind: str = "flat") -> faiss.Index:
 def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[SubmapRecord], *,
                     spec: DescriptorSpec, encoder_config: dict, weights_digest: str, kind: str,
                     params: dict, next_id: int, sources: list[str], preprocess: dict,
-                    kind_requested: str | None = None, clouds=None) -> dict:
+                    kind_requested: str | None = None, clouds=None, registration: dict | None = None) -> dict:
     """Write a complete index into the empty directory ``out_dir``; returns its manifest.
 
     ``kind_requested`` ("auto" or a kind) is kept so that ``add`` and ``remove`` can re-choose
-    an automatically chosen kind as the map grows or shrinks.
+    an automatically chosen kind as the map grows or shrinks. ``registration``: the settings
+    the ``clouds`` were prepared with (``index.registration_settings.settings_of``), checked
+    and written as the manifest's ``registration``; None writes none (read back as the
+    defaults of indexes made before it was recorded).
 
     The caller swaps the directory into place (see ``datasets.files.replace_dir``).
     """
     out_dir = Path(out_dir)
+    if registration is not None:  # refuse to write what could not be read back
+        from index.registration_settings import config_from_settings
+
+        config_from_settings(registration, f"{out_dir}: registration settings to write")
     out_dir.mkdir(parents=True, exist_ok=True)
     ids = kinds.stored_ids(faiss_index)
     if sorted(ids.tolist()) != sorted(r.id for r in records):
@@ -297,7 +321,8 @@ def write_index_dir(out_dir: Path, faiss_index: faiss.Index, records: list[Subma
         out_dir, spec=spec, encoder_config=encoder_config, weights_digest=weights_digest,
         count=faiss_index.ntotal, kind=kind, params=params, next_id=next_id,
         bbox=bounding_box(records), sources=sources, preprocess=preprocess,
-        extra={"kind_requested": kind_requested} if kind_requested else None,
+        extra={**({"kind_requested": kind_requested} if kind_requested else {}),
+               **({MANIFEST_KEY: dict(registration)} if registration is not None else {})} or None,
     )
     write_manifest(out_dir, manifest)
     return manifest

@@ -124,16 +124,22 @@ class PreparedQuery:
 
     ``cloud`` is None where the scan has too few points to register: its verdict is ``unknown``.
     The service computes it while the encoder runs, so the verification after the search starts
-    from it.
+    from it. ``config`` is what it was prepared with (None: not known); :func:`verify` refuses
+    one prepared otherwise than the map's entries.
     """
 
     cloud: RegCloud | None
     ms: float
+    config: RegistrationConfig | None = None
 
 
 def prepare_query(query_points: np.ndarray, config: RegistrationConfig | None = None) -> PreparedQuery:
     """The query's registration features (sensor frame, metres; a benchmark-form cloud is
-    scaled as the builder scales such entries), for :func:`verify`."""
+    scaled as the builder scales such entries), for :func:`verify`.
+
+    ``config``: the map's (``MapIndex.registration_config``: its entries were prepared with it,
+    the range of its sensor profile above all); default ``RegistrationConfig()``, the settings of
+    an index built before they were recorded."""
     import time
 
     t0 = time.perf_counter()
@@ -144,11 +150,12 @@ def prepare_query(query_points: np.ndarray, config: RegistrationConfig | None = 
         from index.build import NOMINAL_SUBMAP_RADIUS_M
 
         xyz = xyz * NOMINAL_SUBMAP_RADIUS_M
+    cfg = config or RegistrationConfig()
     try:
-        cloud = prepare_registration(xyz, config or RegistrationConfig())
+        cloud = prepare_registration(xyz, cfg)
     except RegistrationInputError:  # too few points to register: nothing can be verified
         cloud = None
-    return PreparedQuery(cloud, (time.perf_counter() - t0) * 1e3)
+    return PreparedQuery(cloud, (time.perf_counter() - t0) * 1e3, cfg)
 
 
 def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: list[int], *,
@@ -161,7 +168,10 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
         query_points: (n, 3+) raw points of the query, or its :func:`prepare_query` (made with
             the same ``config``).
         candidate_ids: the descriptor search's ids, best first (-1 padding is skipped).
-        config: registration settings (default: the builder's).
+        config: registration settings (default: the map's, ``map_index.registration_config``,
+            what its entries were prepared with). One given must prepare clouds as the map's
+            entries were (the same ``max_range``, voxel, keypoints...); its other fields (RANSAC,
+            the fine step) are free.
         calibration: the manifest's calibration (default: :data:`DEFAULT_CALIBRATION`).
         workers: threads registering candidates side by side.
         more_ids: the search's next candidates, registered only where the verdict on
@@ -172,12 +182,23 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
     Returns:
         The :class:`Verdict`; its ``verify_ms`` counts the query's features only where they were
         computed here (raw points given).
+
+    Raises:
+        IndexMismatchError: ``config``, or the config a :class:`PreparedQuery` was made with,
+            prepares clouds otherwise than the map's entries were.
     """
     import time
 
+    from index.registration_settings import check_same_clouds
+
     _one_blas_thread()
     t0 = time.perf_counter()
-    cfg = config or RegistrationConfig()
+    entries = map_registration_config(map_index)
+    cfg = config or entries
+    where = str(getattr(map_index, "index_dir", "index"))
+    check_same_clouds(cfg, entries, where)
+    if isinstance(query_points, PreparedQuery) and query_points.config is not None:
+        check_same_clouds(query_points.config, entries, where)
     cal = calibration or DEFAULT_CALIBRATION
     prepared = query_points if isinstance(query_points, PreparedQuery) else prepare_query(query_points, cfg)
     query = prepared.cloud
@@ -200,6 +221,13 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
         by_id[extra.id] = extra
         verdict = rescore([*verified, _verified(-1, extra.id, stored, r, extra)], by_id, cal)
     return replace(verdict, verify_ms=(time.perf_counter() - t0) * 1e3)
+
+
+def map_registration_config(map_index) -> RegistrationConfig:
+    """The settings ``map_index``'s entries were prepared with (``MapIndex.registration_config``;
+    ``RegistrationConfig()`` for a map object without them, e.g. a test's stand-in)."""
+    cfg = getattr(map_index, "registration_config", None)
+    return cfg if isinstance(cfg, RegistrationConfig) else RegistrationConfig()
 
 
 def _register(map_index, query: RegCloud, ranked_ids: list[tuple[int, int]], cfg: RegistrationConfig,

@@ -9,10 +9,18 @@ What changes between sensors is what ``prepare`` must drop or may keep: the near
 narrow forward-looking Livox that sees few points nearby) and whether "up" is known (a vehicle:
 ``gravity="known"``; a handheld sensor: ``gravity="unknown"``, any orientation).
 ``hdl64e`` on a vehicle is exactly ``PrepareConfig()``, what the shipped weights were trained on.
+
+Each profile also names the range of its *registration* clouds (:func:`registration_range`):
+verification crops both the query and the map's stored entries there. ``rpr-index build
+--sensor`` records it in the index manifest, and the service prepares a query's registration
+cloud with the manifest's settings. It is a plain number here: ``model`` sits below
+``registration`` in the import graph, and ``index.registration_settings`` turns it into a
+``registration.RegistrationConfig``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 from model.errors import ConfigError
@@ -20,6 +28,9 @@ from model.preprocess import PrepareConfig
 
 DEFAULT_SENSOR = "hdl64e"
 MOUNTS = ("vehicle", "handheld")
+# metres: registration's crop for a profile that names no other, and for scans of no known
+# sensor; the default of ``registration.RegistrationConfig.max_range`` (a test keeps them equal)
+DEFAULT_REGISTRATION_RANGE = 60.0
 
 
 @dataclass(frozen=True)
@@ -31,12 +42,23 @@ class SensorPrep:
         min_range: metres; nearer returns are the platform itself.
         crop_radius: metres of 3D range kept.
         handheld_min_range: metres; a person holds the sensor closer than a car carries it.
+        registration_range: metres of 3D range kept in the registration clouds of the sensor's
+            scans (query and map entries alike): verification's crop, independent of
+            ``crop_radius`` (the network's input).
     """
 
     description: str
     min_range: float
     crop_radius: float
     handheld_min_range: float = 0.8
+    registration_range: float = DEFAULT_REGISTRATION_RANGE
+
+    def __post_init__(self) -> None:
+        # registration drops the nearest metre itself (registration.prepare_for_registration)
+        if not (isinstance(self.registration_range, int | float) and not isinstance(self.registration_range, bool)
+                and math.isfinite(self.registration_range) and self.registration_range > 1.0):
+            raise ConfigError(f"{self.description}: registration_range must be a finite number of metres above 1, "
+                              f"got {self.registration_range!r}")
 
 
 SENSORS: dict[str, SensorPrep] = {
@@ -49,9 +71,15 @@ SENSORS: dict[str, SensorPrep] = {
     # 50 m of range at best: a 40 m crop would keep a thin rim of far returns only on one side
     "os0-64": SensorPrep("Ouster OS0-64: 64 beams, +-45 deg, 360 deg, short range", min_range=0.5,
                          crop_radius=30.0, handheld_min_range=0.5),
-    # 70 deg forward cone: within 40 m it sees a wedge of street; reach further for structure
+    # 70 deg forward cone: within 40 m it sees a wedge of street; the structure that tells places
+    # apart is far (simulated returns reach 190 m, 99th percentile 123 m). Chosen on the
+    # calibration town (seed 21), confirmed on the held-out seed 11 (issue 11, revisit protocol,
+    # --max-scans 50 --rerank 10): crop 100 m with registration 100 m gave Livox +pose R@1
+    # 79.7/79.7 (none/SO(3)) against 75.0/68.8 at 60/60 m. The two go together: the wider crop
+    # alone lost queries, because a registration cropped at 60 m slides along the straight
+    # streets a forward cone barely constrains, and picks wrong candidates.
     "livox": SensorPrep("Livox-like: non-repetitive rosette, 70 deg cone looking forward", min_range=1.0,
-                        crop_radius=60.0),
+                        crop_radius=100.0, registration_range=100.0),
 }
 
 
@@ -69,6 +97,18 @@ def parse_sensor(name: str) -> tuple[str, str]:
     if mount not in MOUNTS:
         raise ConfigError(f"unknown mount {mount!r} in sensor {name!r}; expected one of {', '.join(MOUNTS)}")
     return sensor, mount
+
+
+def registration_range(name: str | None = DEFAULT_SENSOR) -> float:
+    """Metres of range the registration clouds of a sensor's scans keep (``"livox"`` -> 100).
+
+    ``None`` (no sensor named) is the default profile's. The mount does not change it.
+
+    Raises:
+        ConfigError: an unknown sensor or mount, naming the known ones.
+    """
+    sensor, _ = parse_sensor(DEFAULT_SENSOR if name is None else name)
+    return float(SENSORS[sensor].registration_range)
 
 
 def prepare_config(name: str = DEFAULT_SENSOR, mount: str | None = None, **overrides) -> PrepareConfig:

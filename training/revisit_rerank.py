@@ -16,6 +16,11 @@ scan nearer that pose than every candidate (within ``NEAR_POSE_RADIUS_M``), that
 first, as the service adds the map's entry nearest the pose. The pose answered is the best
 registration's either way.
 
+Registration clouds are prepared as the service prepares them: with the range of the sensor
+profile of the map entry's scan (:func:`registration_config_for`: ``livox`` 100 m, the others
+and unknown labels 60 m), the query like the entries it is registered against, as the service
+prepares a query with its map's manifest settings.
+
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
 minus its inlier count: more inliers, a more confident answer.
 
@@ -67,7 +72,9 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             every scan is turned the same way here.
         found: per query, candidate indices best first (:func:`training.revisit.search_candidates`).
         k: how many of each list are registered and re-ordered.
-        config: :class:`registration.RegistrationConfig` (default: the service's).
+        config: :class:`registration.RegistrationConfig` for every scan (default: the service's,
+            per sensor profile: :func:`registration_config_for` of the candidate's profile, the
+            query prepared with its candidates' settings).
         trusted_inliers: the best registration's inliers from which its pose orders
             ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
         pools: per query, every scan it may be answered with (the protocol's candidates): where
@@ -98,19 +105,43 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
     cfg = config or RegistrationConfig()
     if trusted_inliers is None:
         trusted_inliers = cfg.fine_min_inliers
+    by_profile: dict[str, RegistrationConfig] = {}
+
+    def cfg_of(i: int) -> RegistrationConfig:
+        """The settings scan ``i`` is prepared with as a map entry (and a query against it)."""
+        if config is not None:
+            return config
+        p = scans[i].profile
+        if p not in by_profile:
+            by_profile[p] = registration_config_for(p)
+        return by_profile[p]
     from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
-    clouds: dict[int, object] = {}
+    clouds: dict[tuple[int, tuple], object] = {}
 
-    def cloud(i: int):
-        if i not in clouds:
+    def cloud(i: int, c: RegistrationConfig):
+        key = (i, _cloud_key(c))  # one per scan, unless a query meets candidates of two ranges
+        if key not in clouds:
             s = scans[i]
             try:
-                clouds[i] = prepare(rotated_scan(s.read(), rotation_of(setting, s.key, seed)), cfg)
+                clouds[key] = prepare(rotated_scan(s.read(), rotation_of(setting, s.key, seed)), c)
             except RegistrationInputError as e:
                 log.warning("%s: not registered under %s (%s)", s.key, setting.label, e)
-                clouds[i] = None
-        return clouds[i]
+                clouds[key] = None
+        return clouds[key]
+
+    def register(i: int, cand: np.ndarray, ranks: range, scores: tuple) -> None:
+        """Register query ``i`` onto its candidates at ``ranks``, each group of candidates
+        prepared alike against the query prepared the same way (the service's: a query is
+        prepared with its map's settings)."""
+        groups: dict[tuple, list[int]] = {}
+        for j in ranks:
+            groups.setdefault(_cloud_key(cfg_of(int(cand[j]))), []).append(j)
+        for group in groups.values():
+            c = cfg_of(int(cand[group[0]]))
+            query = cloud(i, c)
+            if query is not None:
+                _register_ranks(query, [(j, cloud(int(cand[j]), c)) for j in group], c, verify_candidates, scores)
 
     out: list[np.ndarray] = []
     near: list[np.ndarray] = []
@@ -131,7 +162,6 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             out.append(cand)
             near.append(cand)
             continue
-        query = cloud(i)
         depth = min(len(cand), max(k, more_k))
         inliers = np.zeros(depth, np.int64)
         fitness = np.zeros(depth)
@@ -139,13 +169,12 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
 
         n = min(k, depth)
         scores = (inliers, fitness, transforms)
-        if query is not None:
-            _register_ranks(query, [(j, cloud(int(cand[j]))) for j in range(n)], cfg, verify_candidates, scores)
+        register(i, cand, range(n), scores)
         best = int(np.argmax(inliers[:n])) if n else 0
-        if query is not None and more_k and depth > n and \
+        if more_k and depth > n and \
                 confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
             # unknown on the first k: the next candidates too, as the service's verify_more_k
-            _register_ranks(query, [(j, cloud(int(cand[j]))) for j in range(n, depth)], cfg, verify_candidates, scores)
+            register(i, cand, range(n, depth), scores)
             n = depth
         head, tail = cand[:n], cand[n:]
         inliers, fitness = inliers[:n], fitness[:n]
@@ -172,6 +201,31 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         bar.update(1)
     bar.close()
     return Reranked(out, top1, pose_error, near)
+
+
+def registration_config_for(profile: str | None):
+    """The service's registration settings for scans of sensor ``profile``: the
+    :class:`registration.RegistrationConfig` defaults with the profile's registration range
+    (:func:`model.sensors.registration_range`) for a sensor :mod:`model.sensors` knows, as
+    ``rpr-index build --sensor`` records it; the defaults for any other label (``kitti``, a
+    label of one's own), as a map built without ``--sensor``.
+    """
+    from model.sensors import SENSORS
+    from registration import RegistrationConfig
+
+    known = profile is not None and profile.partition(":")[0].strip().lower() in SENSORS
+    if not known:
+        return RegistrationConfig()
+    from index.registration_settings import registration_config_for_sensor
+
+    return registration_config_for_sensor(profile)
+
+
+def _cloud_key(config) -> tuple:
+    """What of ``config`` shapes a prepared cloud (index.registration_settings.CLOUD_FIELDS)."""
+    from index.registration_settings import CLOUD_FIELDS
+
+    return tuple(getattr(config, name) for name in CLOUD_FIELDS)
 
 
 def _register_ranks(query, ranked_clouds: list, cfg, verify_candidates, scores: tuple) -> None:

@@ -265,8 +265,12 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
             with MapIndex.open(where, expected_spec=None) as mi:
                 build = {"count": mi.manifest.get("count"), "kind": mi.manifest.get("kind")}
         else:
+            from training.revisit_rerank import registration_config_for
+
+            # the profile's registration range too, as rpr-index build --sensor (queries follow the manifest)
             build = build_index(write_map_folder(map_scans, where.parent / f"{where.name}.map"), where, encoder,
-                                progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none"), profile))
+                                progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none"), profile),
+                                registration_config=registration_config_for(profile))
         build_s = time.perf_counter() - t0
         calibration: dict = {"calibrated": False}
         fitted: dict[str, dict] = {}

@@ -100,15 +100,18 @@ def _localization(matches: list[Match], verified: Verified | None, scan: Prepare
         request_id=request_id_var.get())
 
 
-def _query_features(rt: Any, scan: PreparedScan, verify: bool) -> asyncio.Task | None:
+def _query_features(rt: Any, scan: PreparedScan, verify: bool, index: Any) -> asyncio.Task | None:
     """Start the query's registration features (they need the scan only) so that they run
     beside the encoder: at one request in flight the preprocessing pool's thread is otherwise
-    idle while the encoder works, and verification after the search starts from them."""
+    idle while the encoder works, and verification after the search starts from them.
+
+    They are prepared with the map's registration settings (its manifest's: the range of its
+    sensor profile, 100 m for a Livox map), as its entries were."""
     if not verify:
         return None
-    from index.verification import prepare_query
+    from index.verification import map_registration_config, prepare_query
 
-    return asyncio.ensure_future(rt.run(prepare_query, scan.raw))
+    return asyncio.ensure_future(rt.run(prepare_query, scan.raw, map_registration_config(index)))
 
 
 async def _drop(tasks: list[asyncio.Task | None]) -> None:
@@ -146,7 +149,7 @@ async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encod
     scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points,
                         index.prepare_config)
     verify = verify and index.has_clouds
-    features = _query_features(rt, scan, verify)
+    features = _query_features(rt, scan, verify, index)
     try:
         batch = await batcher.submit(scan.cloud[None])
         [matches], search_ms = await rt.run(search, index, batch.descriptors,
@@ -184,7 +187,7 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
 
     prepared = await asyncio.gather(*(one(i, n, d) for i, (n, d) in enumerate(scans)))
     verify = verify and index.has_clouds
-    features = [_query_features(rt, p, verify) for p in prepared]
+    features = [_query_features(rt, p, verify, index) for p in prepared]
     try:
         batch = await batcher.submit(np.stack([p.cloud for p in prepared]))
         rows, search_ms = await rt.run(search, index, batch.descriptors,

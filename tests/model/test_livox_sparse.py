@@ -19,7 +19,7 @@ from model.preprocess import PrepareConfig, is_benchmark_form, prepare
 from model.rotation import random_so3, random_yaw
 from model.sensors import prepare_config
 
-LIVOX = prepare_config("livox")  # min_range 1, crop 60 m, gravity known
+LIVOX = prepare_config("livox")  # min_range 1, crop 100 m, gravity known
 
 
 def livox_scan(seed: int, n_ground: int = 11000, n_objects: int = 600, half_fov_deg: float = 35.0) -> np.ndarray:
@@ -146,15 +146,15 @@ def test_sparse_descriptor_is_finite_and_rotation_invariant(encoder, gravity, ki
 
 def test_bare_ground_and_empty_shells_are_refused():
     bare = livox_scan(4, n_objects=0)
-    with pytest.raises(PointCountError, match=r"points left after cropping to 1.0-60.0 m of range and removing "
+    with pytest.raises(PointCountError, match=r"points left after cropping to 1.0-100.0 m of range and removing "
                                               r"the ground \(from 11000; \d+ with the ground\).*at least 256 of "
                                               r"them above the ground.*accumulate frames"):
         prepare(bare, LIVOX)
     few = livox_scan(4, n_ground=500, n_objects=300)
-    with pytest.raises(PointCountError, match=r"800 points left after cropping to 1.0-60.0 m of range "
+    with pytest.raises(PointCountError, match=r"800 points left after cropping to 1.0-100.0 m of range "
                                               r"\(from 800\); the encoder needs at least 1024"):
         prepare(few, LIVOX)
-    far = livox_scan(4) + [100.0, 0.0, 0.0]  # everything beyond the crop
+    far = livox_scan(4) + [100.0, 0.0, 0.0]  # everything beyond the crop (the nearest lies 103 m out)
     with pytest.raises(PointCountError, match=r"^0 points left after cropping"):
         prepare(far, LIVOX)
     with pytest.raises(PointCountError, match=r"^0 points left after cropping"):

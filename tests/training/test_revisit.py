@@ -356,7 +356,7 @@ def test_each_sensor_profile_is_prepared_as_the_service_prepares_it():
 
     none, so3 = RotationSetting.parse("none"), RotationSetting.parse("so3")
     assert prepare_config_for(none, "livox") == prepare_config("livox") != PrepareConfig()
-    assert prepare_config_for(none, "livox").crop_radius == 60.0
+    assert prepare_config_for(none, "livox").crop_radius == 100.0
     assert prepare_config_for(so3, "vlp16").gravity == "unknown"
     assert prepare_config_for(none, "vlp16:handheld").gravity == "unknown"  # the mount's own
     assert prepare_config_for(none, "kitti") == prepare_config_for(none) == PrepareConfig()
