@@ -209,7 +209,7 @@ def _build(args) -> int:
     from model.sensors import prepare_config
 
     config = prepare_config(args.sensor) if args.sensor else None  # ConfigError (exit 8) names the known ones
-    registration = registration_config_for_sensor(args.sensor)  # the profile's registration range
+    registration = registration_config_for_sensor(args.sensor)  # the profile's registration range and feature radius
     if args.ray is None and (args.ray_workers is not None or args.ray_retries != 3):
         from model.errors import ConfigError
 

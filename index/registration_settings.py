@@ -17,7 +17,8 @@ act on prepared clouds only and keep their defaults.
 
 An index built before the manifest kept them has no such key: its clouds were made with the
 defaults of the time, :data:`LEGACY_SETTINGS` (60 m), and such an index keeps working as it
-did. To give a Livox map's entries their 100 m clouds, rebuild it with ``--sensor livox``.
+did. To give a Livox map's entries their 100 m clouds and 5 m features, rebuild it with
+``--sensor livox``.
 """
 
 from __future__ import annotations
@@ -104,17 +105,19 @@ def manifest_registration(manifest: dict, where: str = "index") -> RegistrationC
 def registration_config_for_sensor(name: str | None = None) -> RegistrationConfig:
     """The registration settings for scans of a sensor by name (``model.sensors``): the
     defaults of :class:`registration.RegistrationConfig` with the profile's
-    ``registration_range`` as ``max_range`` (``None``: the default profile's).
+    ``registration_range`` as ``max_range`` and its ``registration_feature_radius`` as
+    ``feature_radius`` (``None``: the default profile's).
 
     Raises:
         model.errors.ConfigError: an unknown sensor or mount.
     """
     from dataclasses import replace
 
-    from model.sensors import registration_range
+    from model.sensors import registration_feature_radius, registration_range
     from registration import RegistrationConfig
 
-    return replace(RegistrationConfig(), max_range=registration_range(name))
+    return replace(RegistrationConfig(), max_range=registration_range(name),
+                   feature_radius=registration_feature_radius(name))
 
 
 def same_clouds(a: RegistrationConfig, b: RegistrationConfig) -> bool:

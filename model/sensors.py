@@ -11,7 +11,8 @@ narrow forward-looking Livox that sees few points nearby) and whether "up" is kn
 ``hdl64e`` on a vehicle is exactly ``PrepareConfig()``, what the shipped weights were trained on.
 
 Each profile also names the range of its *registration* clouds (:func:`registration_range`):
-verification crops both the query and the map's stored entries there. ``rpr-index build
+verification crops both the query and the map's stored entries there; and the radius of their
+FPFH features (:func:`registration_feature_radius`; None: registration's default of 3 voxels). ``rpr-index build
 --sensor`` records it in the index manifest, and the service prepares a query's registration
 cloud with the manifest's settings. It is a plain number here: ``model`` sits below
 ``registration`` in the import graph, and ``index.registration_settings`` turns it into a
@@ -45,6 +46,8 @@ class SensorPrep:
         registration_range: metres of 3D range kept in the registration clouds of the sensor's
             scans (query and map entries alike): verification's crop, independent of
             ``crop_radius`` (the network's input).
+        registration_feature_radius: metres, the FPFH radius of those clouds; None keeps
+            registration's default (3 voxels, chosen on KITTI's 360-degree scans).
     """
 
     description: str
@@ -52,6 +55,7 @@ class SensorPrep:
     crop_radius: float
     handheld_min_range: float = 0.8
     registration_range: float = DEFAULT_REGISTRATION_RANGE
+    registration_feature_radius: float | None = None
 
     def __post_init__(self) -> None:
         # registration drops the nearest metre itself (registration.prepare_for_registration)
@@ -59,6 +63,10 @@ class SensorPrep:
                 and math.isfinite(self.registration_range) and self.registration_range > 1.0):
             raise ConfigError(f"{self.description}: registration_range must be a finite number of metres above 1, "
                               f"got {self.registration_range!r}")
+        r = self.registration_feature_radius
+        if r is not None and not (isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0):
+            raise ConfigError(f"{self.description}: registration_feature_radius must be None or a finite number of "
+                              f"metres above 0, got {r!r}")
 
 
 SENSORS: dict[str, SensorPrep] = {
@@ -78,8 +86,13 @@ SENSORS: dict[str, SensorPrep] = {
     # 79.7/79.7 (none/SO(3)) against 75.0/68.8 at 60/60 m. The two go together: the wider crop
     # alone lost queries, because a registration cropped at 60 m slides along the straight
     # streets a forward cone barely constrains, and picks wrong candidates.
+    # FPFH radius 5 m (default 3): a narrow cone holds few voxels, and a descriptor needs more
+    # of them around it. The descriptor's same candidates registered with 3 and with 5 m: the
+    # query's pose right (1 m, 5 deg) for 43 -> 49 of 63 seed-11 Livox revisits (4 m: 49), 32 ->
+    # 32 of 53 on seed 12 (its misses see nothing in common), 155 -> 164 of 211 real Livox Avia
+    # keyframes (../shared/data/real; see the CHANGELOG, issue 11).
     "livox": SensorPrep("Livox-like: non-repetitive rosette, 70 deg cone looking forward", min_range=1.0,
-                        crop_radius=100.0, registration_range=100.0),
+                        crop_radius=100.0, registration_range=100.0, registration_feature_radius=5.0),
 }
 
 
@@ -109,6 +122,18 @@ def registration_range(name: str | None = DEFAULT_SENSOR) -> float:
     """
     sensor, _ = parse_sensor(DEFAULT_SENSOR if name is None else name)
     return float(SENSORS[sensor].registration_range)
+
+
+def registration_feature_radius(name: str | None = DEFAULT_SENSOR) -> float | None:
+    """Metres of FPFH radius for the registration clouds of a sensor's scans (``"livox"`` -> 5),
+    or None for registration's default. ``None`` (no sensor named) is the default profile's.
+
+    Raises:
+        ConfigError: an unknown sensor or mount, naming the known ones.
+    """
+    sensor, _ = parse_sensor(DEFAULT_SENSOR if name is None else name)
+    r = SENSORS[sensor].registration_feature_radius
+    return None if r is None else float(r)
 
 
 def prepare_config(name: str = DEFAULT_SENSOR, mount: str | None = None, **overrides) -> PrepareConfig:

@@ -128,7 +128,8 @@ def test_the_settings_round_trip_through_json():
 def test_old_indexes_mean_todays_defaults_and_the_sensor_table_agrees_with_registration():
     assert LEGACY_SETTINGS == settings_of(RegistrationConfig())
     assert DEFAULT_REGISTRATION_RANGE == RegistrationConfig().max_range == 60.0
-    assert LIVOX.max_range == 100.0 and settings_of(replace(LIVOX, max_range=60.0)) == LEGACY_SETTINGS
+    assert LIVOX.max_range == 100.0 and LIVOX.feature_radius == 5.0
+    assert settings_of(replace(LIVOX, max_range=60.0, feature_radius=None)) == LEGACY_SETTINGS
     for name in ("hdl64e", "vlp16", "hdl32e", "os1-128", "os0-64", "os0-64:handheld", None):
         assert settings_of(registration_config_for_sensor(name)) == LEGACY_SETTINGS, name
     assert set(CLOUD_FIELDS) <= {f.name for f in fields(RegistrationConfig)}

@@ -1,8 +1,10 @@
-"""Each sensor profile's registration range (issue 11), and the other profiles left as they were.
+"""Each sensor profile's registration range and feature radius (issue 11), and the other
+profiles left as they were.
 
-The Livox profile reaches 100 m for both the network's input and registration; every other
-profile keeps the preprocessing it had (pinned here value by value, so its prepared clouds stay
-byte-identical) and the 60 m registration range.
+The Livox profile reaches 100 m for both the network's input and registration, and describes
+its registration clouds with 5 m FPFH; every other profile keeps the preprocessing it had
+(pinned here value by value, so its prepared clouds stay byte-identical), the 60 m registration
+range and registration's default feature radius.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from model.sensors import (
     SENSORS,
     SensorPrep,
     prepare_config,
+    registration_feature_radius,
     registration_range,
 )
 
@@ -42,6 +45,22 @@ def test_livox_reaches_100_m_for_the_network_and_for_registration():
     assert SENSORS["livox"].crop_radius == 100.0 == SENSORS["livox"].registration_range
     assert prepare_config("livox").crop_radius == 100.0 == prepare_config("livox:handheld").crop_radius
     assert registration_range("livox") == 100.0 == registration_range(" LIVOX:handheld ")
+
+
+def test_livox_describes_its_registration_clouds_with_5_m_features_and_the_others_keep_the_default():
+    assert SENSORS["livox"].registration_feature_radius == 5.0
+    assert registration_feature_radius("livox") == 5.0 == registration_feature_radius("livox:handheld")
+    for name in UNCHANGED:
+        assert SENSORS[name].registration_feature_radius is None, name
+        assert registration_feature_radius(name) is None and registration_feature_radius(f"{name}:handheld") is None
+    assert registration_feature_radius() is None and registration_feature_radius(None) is None
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf, "5", True])
+def test_an_impossible_registration_feature_radius_is_refused(bad):
+    with pytest.raises(ConfigError, match=r"registration_feature_radius must be None or a finite number of "
+                                          rf"metres above 0, got {bad!r}"):
+        SensorPrep("a test sensor", min_range=1.0, crop_radius=40.0, registration_feature_radius=bad)
 
 
 def test_every_other_profile_is_unchanged_and_registers_at_60_m():
@@ -81,5 +100,7 @@ def test_an_impossible_registration_range_is_refused(bad):
 def test_an_unknown_sensor_has_no_registration_range():
     with pytest.raises(ConfigError, match=r"unknown sensor 'velodyne'; expected one of hdl64e"):
         registration_range("velodyne")
+    with pytest.raises(ConfigError, match=r"unknown sensor 'velodyne'; expected one of hdl64e"):
+        registration_feature_radius("velodyne")
     with pytest.raises(ConfigError, match="unknown mount 'drone'"):
         registration_range("livox:drone")
