@@ -171,6 +171,7 @@ def run_revisit(args: argparse.Namespace) -> dict:
         raise ConfigError(f"--rerank-more takes 0 or a rank above --rerank ({args.rerank}), found {args.rerank_more}")
     if any(m not in revisit.MODES for m in modes) or not modes:
         raise ConfigError(f"--revisit-modes takes {', '.join(revisit.MODES)}, found {args.revisit_modes}")
+    sensors = revisit.parse_sensor_labels(args.sensor)
     sources = [p for p in (args.data, args.kitti) if p is not None]
     if not sources:
         raise ConfigError("expected --data DIR or --kitti ROOT (scans with poses), found neither")
@@ -186,7 +187,7 @@ def run_revisit(args: argparse.Namespace) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     for source in sources:
         name = source.resolve().name
-        every = revisit.load_scans(source)
+        every = revisit.relabel(revisit.load_scans(source), sensors)
         scans = revisit.thin(every, args.max_scans)
         data = revisit.revisit_data(name, scans, args.gap, modes, radii, cross_sensor=args.cross_sensor)
 
@@ -335,6 +336,10 @@ def parser() -> argparse.ArgumentParser:
                         "(default 25; between the first --radius and this it counts in neither)")
     r.add_argument("--cross-sensor", action="store_true",
                    help="let a query match scans of other sensor profiles (default: its own profile only)")
+    r.add_argument("--sensor", action="append", default=[], metavar="LABEL=SENSOR",
+                   help="prepare and register the scans whose profile label is LABEL (a run's name, or "
+                        "dataset.json's sensor) as those of SENSOR, a profile rpr-index build --sensor knows "
+                        "(livox, vlp16, os0-64:handheld...), as a map of them would be built; repeatable")
     r.add_argument("--verify-profile", default=None,
                    help="the sensor profile whose scans make the verified map and queries (default the first; "
                         "'all': one map and query set per profile)")

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.errors import DatasetError
+from model.errors import ConfigError
 from model.rotation import RotationSetting
 
 log = logging.getLogger(__name__)
@@ -212,6 +213,47 @@ def load_scans(source: str | Path) -> list[Scan]:
         raise DatasetError(f"{root}: expected <run>/velodyne/*.bin with <run>/{SCAN_POSES_CSV}, a KITTI "
                            "sequence (velodyne/ or sequences/), or keyframes (scans/ with poses.txt); found none")
     return sorted(scans, key=lambda s: (s.run, s.time, s.key))
+
+
+def parse_sensor_labels(pairs: Sequence[str]) -> dict[str, str]:
+    """``["livox-hku1=livox"]`` -> ``{"livox-hku1": "livox"}``: profile labels to the sensor
+    profiles of :mod:`model.sensors` (``rpr-eval --sensor``).
+
+    Raises:
+        ConfigError: not ``LABEL=SENSOR``, a label given twice, or a sensor (or mount) that
+            :mod:`model.sensors` does not know.
+    """
+    from model.sensors import parse_sensor
+
+    out: dict[str, str] = {}
+    for pair in pairs:
+        label, sep, sensor = pair.partition("=")
+        label, sensor = label.strip(), sensor.strip()
+        if not sep or not label or not sensor:
+            raise ConfigError(f"--sensor takes LABEL=SENSOR (e.g. livox-hku1=livox), found {pair!r}")
+        if label in out:
+            raise ConfigError(f"--sensor names the label {label!r} twice ({out[label]!r} and {sensor!r})")
+        parse_sensor(sensor)  # an unknown sensor or mount is refused here, before any work
+        out[label] = sensor.lower()
+    return out
+
+
+def relabel(scans: Sequence[Scan], sensors: dict[str, str]) -> list[Scan]:
+    """``scans`` with each profile label of ``sensors`` replaced by its sensor profile (the
+    preprocessing and registration settings follow the profile; a label none of the scans has is
+    refused, as a typo would otherwise leave the scans on the defaults unnoticed).
+
+    Raises:
+        ConfigError: a label that no scan carries, naming the labels found.
+    """
+    if not sensors:
+        return list(scans)
+    found = {s.profile for s in scans}
+    missing = sorted(set(sensors) - found)
+    if missing:
+        raise ConfigError(f"--sensor: no scan has the profile label {', '.join(map(repr, missing))}; "
+                          f"the labels found are {', '.join(sorted(found))}")
+    return [replace(s, profile=sensors.get(s.profile, s.profile)) for s in scans]
 
 
 def thin(scans: Sequence[Scan], max_per_run: int | None) -> list[Scan]:
