@@ -159,6 +159,7 @@ def test_the_cloud_fields_are_exactly_what_changes_a_prepared_cloud(far_scans):
 def test_a_livox_build_records_100_m_and_its_clouds_reach_past_60_m(livox_index):
     manifest = json.loads((livox_index / MANIFEST_FILE).read_text())
     assert manifest[MANIFEST_KEY] == settings_of(LIVOX) and manifest[MANIFEST_KEY]["max_range"] == 100.0
+    assert manifest[MANIFEST_KEY]["feature_radius"] == 5.0
     assert manifest["preprocess"]["crop_radius"] == 100.0
     with MapIndex.open(livox_index, expected_spec=None) as mi:
         assert settings_of(mi.registration_config) == settings_of(LIVOX)
@@ -262,12 +263,13 @@ def test_a_resumed_build_discards_work_made_with_other_registration_settings(tmp
 
 def test_the_cli_builds_with_the_sensors_range_and_info_says_it(far_scans, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cli, "load_encoder", lambda weights: HistogramEncoder())
-    for sensor, want in (("livox", 100.0), ("vlp16", 60.0), (None, 60.0)):
+    for sensor, want, radius in (("livox", 100.0, 5.0), ("vlp16", 60.0, None), (None, 60.0, None)):
         out = tmp_path / f"idx-{sensor}"
         argv = ["build", str(far_scans), "--out", str(out), "--no-progress", "--workers", "0"]
         assert cli.main(argv + (["--sensor", sensor] if sensor else [])) == 0
         manifest = json.loads((out / MANIFEST_FILE).read_text())
         assert manifest[MANIFEST_KEY]["max_range"] == want, sensor
+        assert manifest[MANIFEST_KEY]["feature_radius"] == radius, sensor
         capsys.readouterr()
         assert cli.main(["info", str(out)]) == 0
         assert f"registration    max_range {want} m, voxel 1.0 m" in capsys.readouterr().out
