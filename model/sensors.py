@@ -48,6 +48,8 @@ class SensorPrep:
             ``crop_radius`` (the network's input).
         registration_feature_radius: metres, the FPFH radius of those clouds; None keeps
             registration's default (3 voxels, chosen on KITTI's 360-degree scans).
+        view_deg: horizontal field of view, degrees (360: a spinning sensor). Two scans facing
+            farther apart than this share no direction (the revisit protocol's in-view subset).
     """
 
     description: str
@@ -56,6 +58,7 @@ class SensorPrep:
     handheld_min_range: float = 0.8
     registration_range: float = DEFAULT_REGISTRATION_RANGE
     registration_feature_radius: float | None = None
+    view_deg: float = 360.0
 
     def __post_init__(self) -> None:
         # registration drops the nearest metre itself (registration.prepare_for_registration)
@@ -67,6 +70,9 @@ class SensorPrep:
         if r is not None and not (isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0):
             raise ConfigError(f"{self.description}: registration_feature_radius must be None or a finite number of "
                               f"metres above 0, got {r!r}")
+        v = self.view_deg
+        if not (isinstance(v, int | float) and not isinstance(v, bool) and 0 < v <= 360):
+            raise ConfigError(f"{self.description}: view_deg must be a number of degrees in (0, 360], got {v!r}")
 
 
 SENSORS: dict[str, SensorPrep] = {
@@ -92,7 +98,8 @@ SENSORS: dict[str, SensorPrep] = {
     # 32 of 53 on seed 12 (its misses see nothing in common), 155 -> 164 of 211 real Livox Avia
     # keyframes (../shared/data/real; see the CHANGELOG, issue 11).
     "livox": SensorPrep("Livox-like: non-repetitive rosette, 70 deg cone looking forward", min_range=1.0,
-                        crop_radius=100.0, registration_range=100.0, registration_feature_radius=5.0),
+                        crop_radius=100.0, registration_range=100.0, registration_feature_radius=5.0,
+                        view_deg=70.4),  # the simulator's rosette cone (sim.sensors; a test keeps them equal)
 }
 
 

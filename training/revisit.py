@@ -368,16 +368,13 @@ def heading_difference_deg(a: float, b: np.ndarray) -> np.ndarray:
 
 
 def view_deg(profile: str) -> float:
-    """The horizontal field of view of a sensor profile label, degrees: the cone of a
-    forward-looking (rosette) simulator profile such as ``livox`` (70.4), 360 for the
-    spinning ones and for labels the simulator does not know (real data: no constraint)."""
-    from sim.sensors import profile as sim_profile
+    """The horizontal field of view of a sensor profile label, degrees: the sensor table's
+    (:attr:`model.sensors.SensorPrep.view_deg`: ``livox`` 70.4, the spinning ones 360), and 360
+    for a label no profile has (real data under its own label: no constraint)."""
+    from model.sensors import SENSORS
 
-    try:
-        prof = sim_profile(profile)
-    except Exception:  # noqa: BLE001 - any unknown label: a sensor that sees all round
-        return 360.0
-    return float(prof.fov) if prof.pattern == "rosette" else 360.0
+    sensor = str(profile).partition(":")[0].strip().lower()
+    return float(SENSORS[sensor].view_deg) if sensor in SENSORS else 360.0
 
 
 @dataclass

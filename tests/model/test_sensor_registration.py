@@ -104,3 +104,9 @@ def test_an_unknown_sensor_has_no_registration_range():
         registration_feature_radius("velodyne")
     with pytest.raises(ConfigError, match="unknown mount 'drone'"):
         registration_range("livox:drone")
+
+
+@pytest.mark.parametrize("bad", [0.0, -10.0, 361.0, math.nan, "70", True])
+def test_an_impossible_view_is_refused(bad):
+    with pytest.raises(ConfigError, match=rf"view_deg must be a number of degrees in \(0, 360\], got {bad!r}"):
+        SensorPrep("a test sensor", min_range=1.0, crop_radius=40.0, view_deg=bad)

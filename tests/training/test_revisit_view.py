@@ -24,9 +24,19 @@ def _scan(i: int, x: float, heading_deg: float, profile: str, run: str = "a") ->
 
 
 def test_view_of_each_profile():
-    assert view_deg("livox") == 70.4 and view_deg("livox:handheld") == 70.4
+    assert view_deg("livox") == 70.4 and view_deg("livox:handheld") == 70.4 and view_deg(" LIVOX ") == 70.4
     assert view_deg("hdl64e") == 360.0 and view_deg("os1-128") == 360.0
     assert view_deg("some-real-sensor") == 360.0  # unknown label: no constraint
+
+
+def test_the_sensor_table_agrees_with_the_simulator_on_every_view():
+    """model.sensors carries the views (training may not import sim); the simulator casts them."""
+    from model.sensors import SENSORS
+    from sim.sensors import profile as sim_profile
+
+    for name in SENSORS:
+        prof = sim_profile(name)
+        assert view_deg(name) == (float(prof.fov) if prof.pattern == "rosette" else 360.0), name
 
 
 def test_a_narrow_sensor_counts_only_revisits_that_share_its_view():
