@@ -119,6 +119,13 @@ def parse_sensor(name: str) -> tuple[str, str]:
     return sensor, mount
 
 
+def names_a_sensor(label: str | None) -> bool:
+    """Whether a profile label names one of :data:`SENSORS` (with any mount text after ``:``):
+    ``"livox:handheld"`` does, a recording's own label (``"kitti"``, ``"livox-hku1"``) or None
+    does not. Callers give such labels the default settings instead of refusing them."""
+    return label is not None and str(label).partition(":")[0].strip().lower() in SENSORS
+
+
 def registration_range(name: str | None = DEFAULT_SENSOR) -> float:
     """Metres of range the registration clouds of a sensor's scans keep (``"livox"`` -> 100).
 

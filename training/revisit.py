@@ -292,10 +292,9 @@ def prepare_config_for(setting: RotationSetting, profile: str | None = None):
     default. Under SO(3) gravity is unknown whatever the mount: no axis can be trusted as up.
     """
     from model.preprocess import PrepareConfig
-    from model.sensors import SENSORS, prepare_config
+    from model.sensors import names_a_sensor, prepare_config
 
-    known = profile is not None and profile.partition(":")[0].lower() in SENSORS
-    config = prepare_config(profile) if known else PrepareConfig()
+    config = prepare_config(profile) if names_a_sensor(profile) else PrepareConfig()
     return replace(config, gravity="unknown") if setting.kind == "so3" else config
 
 
@@ -371,10 +370,9 @@ def view_deg(profile: str) -> float:
     """The horizontal field of view of a sensor profile label, degrees: the sensor table's
     (:attr:`model.sensors.SensorPrep.view_deg`: ``livox`` 70.4, the spinning ones 360), and 360
     for a label no profile has (real data under its own label: no constraint)."""
-    from model.sensors import SENSORS
+    from model.sensors import SENSORS, names_a_sensor, parse_sensor
 
-    sensor = str(profile).partition(":")[0].strip().lower()
-    return float(SENSORS[sensor].view_deg) if sensor in SENSORS else 360.0
+    return float(SENSORS[parse_sensor(profile)[0]].view_deg) if names_a_sensor(profile) else 360.0
 
 
 @dataclass

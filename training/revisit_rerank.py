@@ -210,11 +210,10 @@ def registration_config_for(profile: str | None):
     ``rpr-index build --sensor`` records it; the defaults for any other label (``kitti``, a
     label of one's own), as a map built without ``--sensor``.
     """
-    from model.sensors import SENSORS
+    from model.sensors import names_a_sensor
     from registration import RegistrationConfig
 
-    known = profile is not None and profile.partition(":")[0].strip().lower() in SENSORS
-    if not known:
+    if not names_a_sensor(profile):
         return RegistrationConfig()
     from index.registration_settings import registration_config_for_sensor
 

@@ -21,6 +21,7 @@ from model.sensors import (
     DEFAULT_REGISTRATION_RANGE,
     SENSORS,
     SensorPrep,
+    names_a_sensor,
     prepare_config,
     registration_feature_radius,
     registration_range,
@@ -110,3 +111,10 @@ def test_an_unknown_sensor_has_no_registration_range():
 def test_an_impossible_view_is_refused(bad):
     with pytest.raises(ConfigError, match=rf"view_deg must be a number of degrees in \(0, 360\], got {bad!r}"):
         SensorPrep("a test sensor", min_range=1.0, crop_radius=40.0, view_deg=bad)
+
+
+def test_which_labels_name_a_sensor():
+    for label in ("livox", " LIVOX ", "livox:handheld", "os0-64:handheld", "hdl64e"):
+        assert names_a_sensor(label), label
+    for label in ("kitti", "livox-hku1", "ouster-riverside", "", None):
+        assert not names_a_sensor(label), label
