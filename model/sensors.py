@@ -62,17 +62,21 @@ class SensorPrep:
 
     def __post_init__(self) -> None:
         # registration drops the nearest metre itself (registration.prepare_for_registration)
-        if not (isinstance(self.registration_range, int | float) and not isinstance(self.registration_range, bool)
-                and math.isfinite(self.registration_range) and self.registration_range > 1.0):
+        if not (_is_number(self.registration_range) and self.registration_range > 1.0):
             raise ConfigError(f"{self.description}: registration_range must be a finite number of metres above 1, "
                               f"got {self.registration_range!r}")
         r = self.registration_feature_radius
-        if r is not None and not (isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0):
+        if r is not None and not (_is_number(r) and r > 0):
             raise ConfigError(f"{self.description}: registration_feature_radius must be None or a finite number of "
                               f"metres above 0, got {r!r}")
-        v = self.view_deg
-        if not (isinstance(v, int | float) and not isinstance(v, bool) and 0 < v <= 360):
-            raise ConfigError(f"{self.description}: view_deg must be a number of degrees in (0, 360], got {v!r}")
+        if not (_is_number(self.view_deg) and 0 < self.view_deg <= 360):
+            raise ConfigError(f"{self.description}: view_deg must be a number of degrees in (0, 360], "
+                              f"got {self.view_deg!r}")
+
+
+def _is_number(value) -> bool:
+    """A finite int or float (not a bool, which Python counts as an int)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 SENSORS: dict[str, SensorPrep] = {
@@ -134,8 +138,7 @@ def registration_range(name: str | None = DEFAULT_SENSOR) -> float:
     Raises:
         ConfigError: an unknown sensor or mount, naming the known ones.
     """
-    sensor, _ = parse_sensor(DEFAULT_SENSOR if name is None else name)
-    return float(SENSORS[sensor].registration_range)
+    return float(_spec(name).registration_range)
 
 
 def registration_feature_radius(name: str | None = DEFAULT_SENSOR) -> float | None:
@@ -145,9 +148,13 @@ def registration_feature_radius(name: str | None = DEFAULT_SENSOR) -> float | No
     Raises:
         ConfigError: an unknown sensor or mount, naming the known ones.
     """
-    sensor, _ = parse_sensor(DEFAULT_SENSOR if name is None else name)
-    r = SENSORS[sensor].registration_feature_radius
+    r = _spec(name).registration_feature_radius
     return None if r is None else float(r)
+
+
+def _spec(name: str | None) -> SensorPrep:
+    """The profile of a sensor name (None: the default profile's); ConfigError when unknown."""
+    return SENSORS[parse_sensor(DEFAULT_SENSOR if name is None else name)[0]]
 
 
 def prepare_config(name: str = DEFAULT_SENSOR, mount: str | None = None, **overrides) -> PrepareConfig:
