@@ -35,6 +35,8 @@ from index.records import SubmapRecord
 from index.registration_settings import settings_of
 from index.sources import MapItem, read_source
 from index.store import MapIndex, write_index_dir
+from index.verification_settings import MANIFEST_KEY as VERIFICATION_KEY
+from index.verification_settings import manifest_verify_k
 from model.errors import PointCountError
 from model.io import read_scan
 from model.preprocess import PrepareConfig, prepare
@@ -78,7 +80,8 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
                 batch_size: int = 16, workers: int = 2, progress: bool = True, fmt: str | None = None,
                 prepare_config: PrepareConfig | None = None, resume: bool = True, drive_options=None,
                 encode: Callable[..., tuple[np.ndarray, list[StoredCloud | None], dict]] | None = None,
-                registration_config: RegistrationConfig | None = None) -> dict:
+                registration_config: RegistrationConfig | None = None,
+                verification: dict | None = None) -> dict:
     """Encode every scan of ``map_dir`` and write a complete index to ``out_dir``.
 
     Args:
@@ -100,6 +103,9 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
             ``RegistrationConfig()``, 60 m; ``index.registration_settings.registration_config_for_sensor``
             gives a sensor's, as ``rpr-index build --sensor`` does). Its cloud settings go into the
             manifest's ``registration``, and queries are prepared with them.
+        verification: the manifest's ``verification`` (``{"verify_k": N}``, the candidates a
+            query verifies by default; ``index.verification_settings.verification_for``); None
+            writes none (the default depth).
 
     Returns:
         A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput,
@@ -130,7 +136,8 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         manifest = _commit(out_dir, index, records, encoder=encoder, kind=chosen, params=params,
                            next_id=len(items), sources=[str(Path(map_dir).resolve())],
                            preprocess=prepare_config.to_dict(), kind_requested=kind, clouds=clouds,
-                           drives=[drive] if drive else None, registration=settings_of(registration_config))
+                           drives=[drive] if drive else None, registration=settings_of(registration_config),
+                           verification=verification)
         shutil.rmtree(work_dir_for(out_dir), ignore_errors=True)
         shutil.rmtree(scan_dir_for(out_dir), ignore_errors=True)
         wall = time.perf_counter() - t0
@@ -209,7 +216,8 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
                                preprocess=prepare_config.to_dict(),
                                kind_requested=manifest.get("kind_requested"), clouds=clouds,
                                drives=manifest.get("drives", []) + ([drive] if drive else []),
-                               registration=settings_of(registration_config))
+                               registration=settings_of(registration_config),
+                               verification=manifest.get(VERIFICATION_KEY))
         shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
         shutil.rmtree(scan_dir_for(index_dir), ignore_errors=True)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
@@ -264,7 +272,8 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
                                next_id=manifest["next_id"], sources=manifest.get("sources", []),
                                preprocess=manifest.get("preprocess", {}),
                                kind_requested=manifest.get("kind_requested"), clouds=clouds,
-                               drives=manifest.get("drives"), registration=registration)
+                               drives=manifest.get("drives"), registration=registration,
+                               verification=manifest.get(VERIFICATION_KEY))
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
                 "count": len(kept_records), "kind": kind}
 
@@ -453,15 +462,21 @@ def _record(submap_id: int, it: MapItem) -> SubmapRecord:
 def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: str, params: dict,
             next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None,
             clouds: CloudWriter | None = None, drives: list[dict] | None = None,
-            registration: dict | None = None) -> dict:
+            registration: dict | None = None, verification: dict | None = None) -> dict:
     staged = staging_dir(target)
     try:
         manifest = write_index_dir(staged, index, records, spec=encoder.spec, encoder_config=encoder.config,
                                    weights_digest=encoder.weights_digest, kind=kind, params=params,
                                    next_id=next_id, sources=sources, preprocess=preprocess,
                                    kind_requested=kind_requested, clouds=clouds, registration=registration)
-        if drives:  # what the recorded drives were (sensor, poses, keyframes); not part of the index id
+        # neither is part of the index id: what the recorded drives were (sensor, poses,
+        # keyframes), and how deep a query verifies by default
+        if drives:
             manifest["drives"] = drives
+        if verification is not None:
+            manifest_verify_k({VERIFICATION_KEY: verification}, str(target))  # refuse what could not be read back
+            manifest[VERIFICATION_KEY] = dict(verification)
+        if drives or verification is not None:
             write_manifest(staged, manifest)
         replace_dir(staged, target)
     finally:

@@ -75,7 +75,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="the LiDAR the scans come from, for their preprocessing (hdl64e, vlp16, hdl32e, "
                         "os1-128, os0-64, livox; ':handheld' for any orientation); default: hdl64e on a "
                         "vehicle. Queries are prepared the same way (the manifest keeps it), and registered "
-                        "with the sensor's registration range (livox 100 m, the others 60 m)")
+                        "with the sensor's registration range (livox 100 m, the others 60 m) and verify "
+                        "the sensor's number of candidates (livox 25, the others 10)")
+    b.add_argument("--verify-k", type=int, default=None, metavar="N",
+                   help="candidates a query of this map verifies where it names no number, kept in the "
+                        "manifest (1-50; default: the --sensor's, else 10)")
     b.add_argument("--kind", choices=("auto", "flat", "hnsw", "ivf", "ivfpq"), default="auto",
                    help="auto (default): flat (exact) up to 200k submaps, IVF up to 2M, IVF-PQ with exact "
                         "re-ranking from a memory-mapped float16 copy beyond")
@@ -117,7 +121,8 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--weights", default=None, help="encoder checkpoint (default: packaged weights)")
     q.add_argument("--no-verify", action="store_true",
                    help="descriptor ranking only (default: re-rank the top --verify-k by registration)")
-    q.add_argument("--verify-k", type=int, default=10, help="candidates to verify (default 10)")
+    q.add_argument("--verify-k", type=int, default=None,
+                   help="candidates to verify (default: the map's, 10 unless built for a sensor that needs more)")
     q.add_argument("--verify-more-k", type=int, default=None,
                    help="where the top --verify-k leave the scan unknown, also verify the search's candidates "
                         "up to this rank (0: never; default: the service's)")
@@ -206,10 +211,12 @@ def _encoder_for_building(args):
 def _build(args) -> int:
     from index.build import build_index
     from index.registration_settings import registration_config_for_sensor
+    from index.verification_settings import verification_for
     from model.sensors import prepare_config
 
     config = prepare_config(args.sensor) if args.sensor else None  # ConfigError (exit 8) names the known ones
     registration = registration_config_for_sensor(args.sensor)  # the profile's registration range and feature radius
+    verification = verification_for(args.sensor, args.verify_k)  # ConfigError: outside 1..50
     if args.ray is None and (args.ray_workers is not None or args.ray_retries != 3):
         from model.errors import ConfigError
 
@@ -217,7 +224,7 @@ def _build(args) -> int:
     options = dict(kind=args.kind, batch_size=args.batch_size, workers=args.workers,
                    progress=not args.no_progress, fmt=args.format, resume=not args.no_resume,
                    drive_options=_drive_options(args), prepare_config=config,
-                   registration_config=registration)
+                   registration_config=registration, verification=verification)
     if args.ray is not None:  # only here is Ray imported (index.distributed)
         from index.distributed import EncoderFactory, build_index_on_ray, import_ray
 
@@ -335,6 +342,7 @@ def _info(args) -> int:
         ("runs", ", ".join(f"{k} ({v})" for k, v in info["runs"].items())),
         ("registration", f"max_range {info['registration']['max_range']} m, voxel {info['registration']['voxel']} m"
                          + ("" if info["registration"]["recorded"] else " (not recorded: built before; defaults)")),
+        ("verify_k", f"{info['verify_k']} candidates verified by default"),
     ]
     for key, value in rows:
         print(f"{key:<15} {value}")
@@ -364,11 +372,15 @@ def _query(args) -> int:
     from model.io import format_from_suffix, read_scan
     from model.preprocess import prepare
 
-    more_k = DEFAULT_VERIFY_MORE_K if args.verify_more_k is None else args.verify_more_k
-    check_verify_depth(args.verify_k, more_k)
     encoder = load_encoder(args.weights)
     with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
                        expected_weights_digest=encoder.weights_digest) as idx:
+        if args.verify_k is None:
+            args.verify_k = idx.verify_k
+        more_k = DEFAULT_VERIFY_MORE_K if args.verify_more_k is None else args.verify_more_k
+        if args.verify_more_k is None and more_k <= args.verify_k:
+            more_k = 0  # the default deeper pass reaches no further than this map's depth
+        check_verify_depth(args.verify_k, more_k)
         points = read_scan(args.scan, args.format or format_from_suffix(args.scan))
         cloud = prepare(points, idx.prepare_config)
         descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)

@@ -30,6 +30,7 @@ from index.manifest import (
 from index.metadata import METADATA_FILE, MetadataReader, write_metadata
 from index.records import SubmapRecord, bounding_box
 from index.registration_settings import MANIFEST_KEY, manifest_registration, settings_of
+from index.verification_settings import manifest_verify_k
 from model.preprocess import PrepareConfig
 from model.spec import DESCRIPTOR_SPEC, DescriptorSpec
 
@@ -55,6 +56,7 @@ class MapIndex:
         self.spec = DescriptorSpec.from_dict(manifest["spec"])
         # read once, at open (which checked it first): a malformed entry fails there, not on a query
         self._registration = manifest_registration(manifest, str(self.index_dir))
+        self._verify_k = manifest_verify_k(manifest, str(self.index_dir))
         self._clouds = CloudReader(self.index_dir) if CloudReader.present(self.index_dir) else None
         self._browser: MapBrowser | None = None  # opened on first use: most clients never list the map
         self._browser_lock = threading.Lock()
@@ -136,6 +138,12 @@ class MapIndex:
         ``registration``; an index built before it was recorded: the 60 m defaults of the time).
         A query must be prepared with the same (:func:`index.verification.prepare_query`)."""
         return self._registration
+
+    @property
+    def verify_k(self) -> int:
+        """Candidates a query verifies where it names no number (the manifest's ``verification``,
+        recorded by ``rpr-index build --sensor`` or ``--verify-k``; 10 without one)."""
+        return self._verify_k
 
     @property
     def calibration(self) -> dict | None:
@@ -263,6 +271,7 @@ class MapIndex:
             "sources": m.get("sources", []),
             # the settings of the stored clouds; "recorded": False for an index built before them
             "registration": {**settings_of(self._registration), "recorded": MANIFEST_KEY in m},
+            "verify_k": self._verify_k,  # candidates a query verifies by default
         }
 
 

@@ -14,7 +14,8 @@ Each profile also names the range of its *registration* clouds (:func:`registrat
 verification crops both the query and the map's stored entries there; and the radius of their
 FPFH features (:func:`registration_feature_radius`; None: registration's default of 3 voxels). ``rpr-index build
 --sensor`` records it in the index manifest, and the service prepares a query's registration
-cloud with the manifest's settings. It is a plain number here: ``model`` sits below
+cloud with the manifest's settings. The manifest also gets the number of candidates a query of
+that map verifies (:func:`verify_depth`: a narrow cone needs more). It is a plain number here: ``model`` sits below
 ``registration`` in the import graph, and ``index.registration_settings`` turns it into a
 ``registration.RegistrationConfig``.
 """
@@ -32,6 +33,9 @@ MOUNTS = ("vehicle", "handheld")
 # metres: registration's crop for a profile that names no other, and for scans of no known
 # sensor; the default of ``registration.RegistrationConfig.max_range`` (a test keeps them equal)
 DEFAULT_REGISTRATION_RANGE = 60.0
+# candidates verification registers for a profile that names no other depth (the service's and
+# ``rpr-index query``'s default for a map built without ``--sensor``)
+DEFAULT_VERIFY_K = 10
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,8 @@ class SensorPrep:
             registration's default (3 voxels, chosen on KITTI's 360-degree scans).
         view_deg: horizontal field of view, degrees (360: a spinning sensor). Two scans facing
             farther apart than this share no direction (the revisit protocol's in-view subset).
+        verify_k: the search's candidates verification registers by default for a map of the
+            sensor's scans (``rpr-index build --sensor`` records it in the manifest).
     """
 
     description: str
@@ -59,6 +65,7 @@ class SensorPrep:
     registration_range: float = DEFAULT_REGISTRATION_RANGE
     registration_feature_radius: float | None = None
     view_deg: float = 360.0
+    verify_k: int = DEFAULT_VERIFY_K
 
     def __post_init__(self) -> None:
         # registration drops the nearest metre itself (registration.prepare_for_registration)
@@ -72,6 +79,9 @@ class SensorPrep:
         if not (_is_number(self.view_deg) and 0 < self.view_deg <= 360):
             raise ConfigError(f"{self.description}: view_deg must be a number of degrees in (0, 360], "
                               f"got {self.view_deg!r}")
+        if not (isinstance(self.verify_k, int) and not isinstance(self.verify_k, bool) and 1 <= self.verify_k <= 50):
+            raise ConfigError(f"{self.description}: verify_k must be a whole number of candidates in 1..50, "
+                              f"got {self.verify_k!r}")
 
 
 def _is_number(value) -> bool:
@@ -101,9 +111,15 @@ SENSORS: dict[str, SensorPrep] = {
     # query's pose right (1 m, 5 deg) for 43 -> 49 of 63 seed-11 Livox revisits (4 m: 49), 32 ->
     # 32 of 53 on seed 12 (its misses see nothing in common), 155 -> 164 of 211 real Livox Avia
     # keyframes (../shared/data/real; see the CHANGELOG, issue 11).
+    # Verify 25 candidates, not 10: a narrow cone's right scan often ranks 11-25 in the search
+    # while a wrong top-10 candidate clears the uncalibrated inlier bar, so the deeper pass of
+    # verify_more_k never runs. Measured (eval/revisit-verify25, --rerank 25 against 10): real
+    # Livox Avia + pose R@1 98.1 -> 99.5 unrotated, localised 87.2 -> 89.6; seed-11 Livox 84.4 ->
+    # 85.9; 1.9x the verification time of a Livox query.
     "livox": SensorPrep("Livox-like: non-repetitive rosette, 70 deg cone looking forward", min_range=1.0,
                         crop_radius=100.0, registration_range=100.0, registration_feature_radius=5.0,
-                        view_deg=70.4),  # the simulator's rosette cone (sim.sensors; a test keeps them equal)
+                        view_deg=70.4,  # the simulator's rosette cone (sim.sensors; a test keeps them equal)
+                        verify_k=25),
 }
 
 
@@ -150,6 +166,16 @@ def registration_feature_radius(name: str | None = DEFAULT_SENSOR) -> float | No
     """
     r = _spec(name).registration_feature_radius
     return None if r is None else float(r)
+
+
+def verify_depth(name: str | None = DEFAULT_SENSOR) -> int:
+    """Candidates verification registers by default for a map of a sensor's scans (``"livox"``
+    -> 25, the others 10). ``None`` (no sensor named) is the default profile's.
+
+    Raises:
+        ConfigError: an unknown sensor or mount, naming the known ones.
+    """
+    return int(_spec(name).verify_k)
 
 
 def _spec(name: str | None) -> SensorPrep:

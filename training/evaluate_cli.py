@@ -167,6 +167,8 @@ def run_revisit(args: argparse.Namespace) -> dict:
         raise ConfigError(f"expected positive --radius and --gap >= 0, found {radii} and {args.gap}")
     if args.rerank < 0:
         raise ConfigError(f"--rerank takes the number of candidates to re-order (0: off), found {args.rerank}")
+    if args.rerank_per_sensor and not args.rerank:
+        raise ConfigError("--rerank-per-sensor needs --rerank K (the depth of queries of no known sensor)")
     if args.rerank_more and (not args.rerank or args.rerank_more <= args.rerank):
         raise ConfigError(f"--rerank-more takes 0 or a rank above --rerank ({args.rerank}), found {args.rerank_more}")
     if any(m not in revisit.MODES for m in modes) or not modes:
@@ -181,7 +183,8 @@ def run_revisit(args: argparse.Namespace) -> dict:
     families = models + ["rprnet"] * len(args.extra_weights)
     out: dict = {"protocol": {"name": "revisit", "gap_s": args.gap, "radii_m": radii, "modes": modes,
                               "rotations": rotations, "seed": args.seed, "max_scans_per_run": args.max_scans,
-                              "rerank_k": args.rerank, "rerank_more_k": args.rerank_more},
+                              "rerank_k": args.rerank, "rerank_more_k": args.rerank_more,
+                              "rerank_per_sensor": args.rerank_per_sensor},
                  "models": {m.name: m.info for m in methods}, "datasets": {}}
     verified: dict = {"datasets": {}}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -198,6 +201,7 @@ def run_revisit(args: argparse.Namespace) -> dict:
 
         result = revisit.evaluate_revisits(methods, data, rotations, seed=args.seed, progress=progress,
                                            on_setting=keep, rerank=args.rerank, rerank_more=args.rerank_more,
+                                           rerank_per_sensor=args.rerank_per_sensor,
                                            rerank_methods=[m.name for m, family in zip(methods, families, strict=True)
                                                            if args.rerank_baselines or family == "rprnet"])
         keep(result)
@@ -318,6 +322,10 @@ def parser() -> argparse.ArgumentParser:
                    help="with --rerank K, where a query's top K leave it unknown (uncalibrated default: fewer "
                         "than 15 inliers), also register its candidates up to rank K2, as the service's "
                         "verify_more_k (default 0: off)")
+    r.add_argument("--rerank-per-sensor", action="store_true",
+                   help="with --rerank K, a query of a known sensor profile registers that profile's number of "
+                        "candidates instead of K (livox 25, the others 10), as a map built with "
+                        "rpr-index build --sensor verifies its queries")
     r.add_argument("--rerank-baselines", action="store_true",
                    help="with --rerank, re-rank Scan Context's and PointNetVLAD's answers too (default RPR-Net only)")
     r.add_argument("--verify", action="store_true",

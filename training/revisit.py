@@ -563,7 +563,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                       on_prepared: Callable[[RotationSetting, list[np.ndarray | None]], None] | None = None,
                       on_setting: Callable[[dict], None] | None = None,
                       rerank: int = 0, rerank_methods: Sequence[str] | None = None,
-                      rerank_more: int = 0) -> dict:
+                      rerank_more: int = 0, rerank_per_sensor: bool = False) -> dict:
     """Every method under every rotation on one source: ``{"rows": [...], "failures": {...}}``.
 
     Each row: dataset, profile (``all`` and each profile), model, rotation, and the figures of
@@ -574,6 +574,8 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
     (:func:`training.revisit_rerank.rerank_by_registration`, as the service's ``verify=true``),
     and a row ``<name>+pose`` whose top ``rerank`` are ordered by distance from the verified
     pose, as the service answers (the pool's scan nearest the pose may come to the top).
+    ``rerank_more`` and ``rerank_per_sensor`` are :func:`~training.revisit_rerank.rerank_by_registration`'s
+    ``more_k`` and ``per_sensor_k``.
     """
     rows, failures, timings = [], {}, {}
     for text in settings:
@@ -599,7 +601,7 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
                 t0 = time.perf_counter()
                 pools = [c[valid[c]] for c in data.candidates]
                 rr = rerank_by_registration(data.scans, setting, found, rerank, seed, progress=progress,
-                                            pools=pools, more_k=rerank_more)
+                                            pools=pools, more_k=rerank_more, per_sensor_k=rerank_per_sensor)
                 timings[f"{method.name}+reg/{setting.label}"] = round(time.perf_counter() - t0, 2)
                 answers.append((f"{method.name}+reg", rr.found, rr.top1_distance, rr.localised()))
                 answers.append((f"{method.name}+pose", rr.found_near, rr.top1_distance, rr.localised()))

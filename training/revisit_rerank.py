@@ -63,7 +63,8 @@ class Reranked(NamedTuple):
 def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray], k: int = DEFAULT_RERANK_K,
                            seed: int = 0, config=None, progress: bool = False,
                            trusted_inliers: int | None = None,
-                           pools: Sequence[np.ndarray] | None = None, more_k: int = 0) -> Reranked:
+                           pools: Sequence[np.ndarray] | None = None, more_k: int = 0,
+                           per_sensor_k: bool = False) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -83,6 +84,10 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             uncalibrated default (:data:`index.verification.DEFAULT_CALIBRATION`: fewer than 15
             inliers), the list's candidates up to this rank are registered too and re-ordered
             with the first ``k``, as the service's ``verify_more_k`` (0: off).
+        per_sensor_k: a query of a sensor profile :mod:`model.sensors` knows registers that
+            profile's number of candidates (:func:`model.sensors.verify_depth`: ``livox`` 25, the
+            others 10) instead of ``k``, as a map built with ``rpr-index build --sensor`` verifies
+            its queries; ``more_k`` then applies only where it reaches past that number.
 
     Returns:
         A :class:`Reranked`.
@@ -116,6 +121,12 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             by_profile[p] = registration_config_for(p)
         return by_profile[p]
     from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of
+    from model.sensors import names_a_sensor, verify_depth
+
+    def k_of(i: int) -> int:
+        """Candidates query ``i`` registers first."""
+        p = scans[i].profile
+        return verify_depth(p) if per_sensor_k and names_a_sensor(p) else k
     limit_blas_threads(1)  # small products: one BLAS thread is fastest (registration/verify.py)
     clouds: dict[tuple[int, tuple], object] = {}
 
@@ -162,16 +173,17 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             out.append(cand)
             near.append(cand)
             continue
-        depth = min(len(cand), max(k, more_k))
+        ki = k_of(i)
+        depth = min(len(cand), max(ki, more_k))
         inliers = np.zeros(depth, np.int64)
         fitness = np.zeros(depth)
         transforms: dict[int, np.ndarray] = {}
 
-        n = min(k, depth)
+        n = min(ki, depth)
         scores = (inliers, fitness, transforms)
         register(i, cand, range(n), scores)
         best = int(np.argmax(inliers[:n])) if n else 0
-        if more_k and depth > n and \
+        if more_k > ki and depth > n and \
                 confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
             # unknown on the first k: the next candidates too, as the service's verify_more_k
             register(i, cand, range(n, depth), scores)

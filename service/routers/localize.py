@@ -52,7 +52,8 @@ _TOP_K = Query(5, ge=1, le=100, description="matches to return")
 _PRE = Query(False, description="the scan is already in benchmark form (4096 points, unit ball)")
 _VERIFY = Query(True, description="re-rank the top verify_k by registration and give the scan's pose, "
                 "a status and a confidence (false: descriptor ranking only, the fast path)")
-_VERIFY_K = Query(10, ge=1, le=50, description="candidates to register when verifying")
+_VERIFY_K = Query(None, ge=1, le=50, description="candidates to register when verifying (default: the "
+                  "map's, 10 unless it was built for a sensor that needs more: livox 25)")
 _VERIFY_MORE_K = Query(None, ge=0, le=50, description="where the top verify_k leave the scan unknown, "
                        "also register the search's candidates up to this rank (0: never; default: the "
                        "server's verify_more_k)")
@@ -141,9 +142,10 @@ async def _checked(rt: Any, index: Any, features: asyncio.Task | None, matches: 
 async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encoder: EncoderDep,
                    rt: RuntimeDep, settings: SettingsDep, metrics: MetricsDep,
                    fmt: str = _FMT, top_k: int = _TOP_K, preprocessed: bool = _PRE,
-                   verify: bool = _VERIFY, verify_k: int = _VERIFY_K,
+                   verify: bool = _VERIFY, verify_k: int | None = _VERIFY_K,
                    verify_more_k: int | None = _VERIFY_MORE_K) -> Localization:
     t0 = time.perf_counter()
+    verify_k = index.verify_k if verify_k is None else verify_k
     more_k = _more_k(settings, verify_k, verify_more_k)
     scans = await read_scans(request, settings.max_body_bytes, max_files=1)
     scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points,
@@ -170,9 +172,10 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
                          encoder: EncoderDep, rt: RuntimeDep, settings: SettingsDep,
                          metrics: MetricsDep, fmt: str = _FMT, top_k: int = _TOP_K,
                          preprocessed: bool = _PRE, verify: bool = _VERIFY,
-                         verify_k: int = _VERIFY_K,
+                         verify_k: int | None = _VERIFY_K,
                          verify_more_k: int | None = _VERIFY_MORE_K) -> BatchLocalization:
     t0 = time.perf_counter()
+    verify_k = index.verify_k if verify_k is None else verify_k
     more_k = _more_k(settings, verify_k, verify_more_k)
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise BadRequestError("/localize/batch expects a multipart form with one file per scan")

@@ -324,6 +324,34 @@ def test_more_candidates_are_registered_only_where_the_first_k_leave_the_query_u
         rerank_by_registration(scans, setting, found, k=2, more_k=2)
 
 
+def test_per_sensor_depth_registers_a_livox_querys_25_and_keeps_k_for_other_labels(toy, monkeypatch):
+    """With ``per_sensor_k``, a query labelled ``livox`` registers its profile's 25 candidates
+    (here all 4: the revisit at rank 3 comes first) where k = 2 stops short of it; a label of no
+    known sensor keeps k; more_k reaches past neither depth of 25, so it adds nothing there."""
+    from dataclasses import replace
+
+    import registration
+    from training.revisit_rerank import rerank_by_registration
+
+    scans, q, _, near, far, found = _revisit_behind_far_scans(toy)
+    registered = []
+    real = registration.verify_candidates
+    monkeypatch.setattr(registration, "verify_candidates",
+                        lambda query, clouds, cfg: registered.append(len(clouds)) or real(query, clouds, cfg))
+    setting = RotationSetting.parse("none")
+    for label, want, first in (("livox", [4], {near}), ("kitti", [2], {far[0], far[1]}),
+                               ("livox:handheld", [4], {near})):
+        labelled = list(scans)
+        labelled[q] = replace(scans[q], profile=label)
+        registered.clear()
+        rr = rerank_by_registration(labelled, setting, found, k=2, per_sensor_k=True)
+        assert registered == want and int(rr.found[q][0]) in first, label
+    labelled[q] = replace(scans[q], profile="livox")
+    registered.clear()
+    rerank_by_registration(labelled, setting, found, k=2, more_k=4, per_sensor_k=True)
+    assert registered == [4]  # one pass of its 25 (4 here), no deeper pass
+
+
 def test_order_near_pose_sorts_by_distance_and_keeps_ties_in_score_order():
     from training.revisit_rerank import order_near_pose
 
