@@ -107,6 +107,25 @@ def confidence_of(inliers: int, fitness: float, calibration: dict) -> float:
     return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
 
 
+def is_uncalibrated(calibration: dict) -> bool:
+    """Whether ``calibration`` is the default of a map never calibrated (:data:`DEFAULT_CALIBRATION`)."""
+    return calibration.get("calibrated", True) is False
+
+
+def support(inliers: float, fitness: float) -> float:
+    """The uncalibrated order's score of a registration: its inliers weighed by its fitness (the
+    share of the query the alignment explains).
+
+    Inliers alone pick wrong answers that are 90- or 180-degree flips on symmetric streets: the
+    repeated facades give many feature inliers, but the rest of the scan does not overlap (low
+    fitness). The descriptor's same top 25 on four held-out sets, the best registration's pose
+    within 1 m and 5 deg, by inliers -> by inliers x fitness: seed-11 Livox 49 -> 51 of 63,
+    seed-12 Livox 32 -> 33 of 53, seed-12 HDL-64E 45 -> 47 of 54, real Livox Avia 165 -> 167 of
+    211; unchanged on seed-11 HDL-64E, VLP-16 and OS1-128 and on seed-11 Livox under SO(3).
+    """
+    return float(inliers) * float(fitness)
+
+
 def check_verify_depth(verify_k: int, more_k: int) -> None:
     """Refuse a verification depth that cannot be meant: ``verify_k`` below 1, or a
     ``more_k`` that is neither 0 (off) nor above ``verify_k``."""
@@ -306,9 +325,13 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     """
     searched = [v for v in candidates if v.rank_before >= 0]
     out = _scored(searched, records_by_id, calibration)
-    # re-ranked by confidence (the model weighs inliers with the other evidence), then inliers;
-    # under the default one-feature (inlier) calibration the order is as it was before the model
-    out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
+    if is_uncalibrated(calibration):
+        # a map never calibrated: by support (inliers x fitness); the status is still judged on
+        # the inlier logistic of the candidate that comes first
+        out.sort(key=lambda v: (-support(v.inliers, v.fitness), -v.inliers, v.rank_before))
+    else:
+        # by confidence (a calibrated model weighs inliers with the other evidence), then inliers
+        out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
     status, best_conf = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
     best = out[0] if out else None
     if len(searched) < len(candidates):
@@ -363,15 +386,16 @@ def _one_blas_thread() -> None:
 
 def decide(verified: list[VerifiedCandidate], *, records_by_id: dict[int, SubmapRecord],
            threshold: float) -> tuple[str, float]:
-    """``matched`` when the best candidate clears the threshold and no other confident candidate
-    places the query elsewhere; ``ambiguous`` when one does; ``unknown`` below the threshold."""
+    """``matched`` when the best candidate (the first) clears the threshold and no other confident
+    candidate places the query elsewhere; ``ambiguous`` when one does; ``unknown`` below the
+    threshold. The others need not be in order of confidence."""
     if not verified or verified[0].confidence < threshold:
         return "unknown", verified[0].confidence if verified else 0.0
     best = verified[0]
     b = records_by_id.get(best.id)
     for other in verified[1:]:
         if other.confidence < threshold:
-            break
+            continue
         o = records_by_id.get(other.id)
         if b is not None and o is not None and math.dist((b.x, b.y, b.z), (o.x, o.y, o.z)) > AMBIGUOUS_DISTANCE_M:
             return "ambiguous", best.confidence

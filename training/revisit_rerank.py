@@ -3,8 +3,8 @@
 What ``POST /localize`` does with ``verify=true``, on the revisit protocol's own candidates:
 the query scan and each of its top ``k`` candidate scans (both turned as the rotation setting
 turns them) are registered (:func:`registration.verify_candidates`, the service's settings),
-and the ``k`` are re-ordered by inlier count, then fitness, then descriptor rank: the order of
-the service's default (inlier) calibration. Ranks beyond ``k`` keep the descriptor's order, so
+and the ``k`` are re-ordered by support (inliers x fitness, :func:`index.verification.support`),
+then inliers, then descriptor rank: the order of an uncalibrated map's answer. Ranks beyond ``k`` keep the descriptor's order, so
 recall@k and beyond are unchanged and recall@1 after re-ranking is bounded by recall@k before.
 
 A second order, ``found_near``, is what a robot wants on top once the pose is verified: the
@@ -22,7 +22,7 @@ and unknown labels 60 m), the query like the entries it is registered against, a
 prepares a query with its map's manifest settings.
 
 The top-1 "distance" of the re-ranked answer (what the precision-recall curve thresholds) is
-minus its inlier count: more inliers, a more confident answer.
+minus its support: more inliers explaining more of the scan, a more confident answer.
 
 The answer also carries a pose: the candidate's pose composed with the registration. Its error
 against the query's true pose is what a robot acts on, whichever scan was answered: a query is
@@ -120,7 +120,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         if p not in by_profile:
             by_profile[p] = registration_config_for(p)
         return by_profile[p]
-    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of
+    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of, support
     from model.sensors import names_a_sensor, verify_depth
 
     def k_of(i: int) -> int:
@@ -182,7 +182,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         n = min(ki, depth)
         scores = (inliers, fitness, transforms)
         register(i, cand, range(n), scores)
-        best = int(np.argmax(inliers[:n])) if n else 0
+        best = _support_order(inliers[:n], fitness[:n])[0] if n else 0
         if more_k > ki and depth > n and \
                 confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
             # unknown on the first k: the next candidates too, as the service's verify_more_k
@@ -190,9 +190,9 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             n = depth
         head, tail = cand[:n], cand[n:]
         inliers, fitness = inliers[:n], fitness[:n]
-        order = sorted(range(len(head)), key=lambda j: (-inliers[j], -fitness[j], j))
+        order = _support_order(inliers, fitness)
         out.append(np.concatenate([head[order], tail]))
-        top1[i] = -float(inliers[order[0]])
+        top1[i] = -support(inliers[order[0]], fitness[order[0]])
         ranked = head[order]
         if order[0] in transforms:
             c = int(head[order[0]])
@@ -213,6 +213,14 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         bar.update(1)
     bar.close()
     return Reranked(out, top1, pose_error, near)
+
+
+def _support_order(inliers: np.ndarray, fitness: np.ndarray) -> list[int]:
+    """Positions by :func:`index.verification.support` (inliers x fitness), then inliers, then
+    descriptor rank: the order of an uncalibrated map's verified answer."""
+    from index.verification import support
+
+    return sorted(range(len(inliers)), key=lambda j: (-support(inliers[j], fitness[j]), -inliers[j], j))
 
 
 def registration_config_for(profile: str | None):

@@ -279,3 +279,45 @@ def test_calibrate_refuses_an_index_without_clouds(small_map, tmp_path):
     (tmp_path / "idx" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(IndexError_, match="no registration clouds"):
         calibrate(tmp_path / "idx", progress=False)
+
+
+def test_an_uncalibrated_map_ranks_by_inliers_times_fitness_a_calibrated_one_by_confidence():
+    """Entry 0: 40 inliers explaining a fifth of the scan (a flip on a symmetric street, support
+    8); entry 1: 25 inliers explaining 80% (support 20). Uncalibrated, entry 1 is the answer and
+    both clear the inlier bar, 30 m apart: ambiguous. A one-feature inlier calibration that was
+    fitted (``calibrated``) keeps ordering by its confidence: entry 0 first."""
+    from dataclasses import replace
+
+    from index.verification import DEFAULT_CALIBRATION, rescore, support
+
+    assert support(40, 0.2) == 8.0 and support(25, 0.8) == 20.0
+    records = {0: _record(0, 0.0), 1: _record(1, 30.0)}
+    cands = [replace(_candidate(0, 40, 0.0), fitness=0.2), replace(_candidate(1, 25, 30.0), fitness=0.8)]
+    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    assert verdict.best.id == 1 and verdict.status == "ambiguous"
+    fitted = {**DEFAULT_CALIBRATION, "calibrated": True}
+    assert rescore(cands, records, fitted).best.id == 0
+    # the answer first by support is judged on its own inliers: 12 (below the bar of 15) is unknown,
+    # though a candidate behind it has 40
+    cands[1] = replace(cands[1], inliers=12, fitness=0.9)
+    records[1] = _record(1, 0.5)
+    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    assert verdict.best.id == 1 and verdict.status == "unknown"
+
+
+def test_ambiguity_is_found_behind_a_candidate_that_is_not_confident():
+    """The others need not come in order of confidence: a confident candidate 40 m away, listed
+    behind one that is not, still makes the answer ambiguous."""
+    from index.verification import decide
+
+    records = {0: _record(0, 0.0), 1: _record(1, 2.0), 2: _record(2, 40.0)}
+    listed = [replace_conf(_candidate(0, 40, 0.0), 0.99), replace_conf(_candidate(1, 3, 0.0), 0.1),
+              replace_conf(_candidate(2, 30, 0.0), 0.95)]
+    assert decide(listed, records_by_id=records, threshold=0.9) == ("ambiguous", 0.99)
+    assert decide(listed[:2], records_by_id=records, threshold=0.9) == ("matched", 0.99)
+
+
+def replace_conf(candidate, confidence):
+    from dataclasses import replace
+
+    return replace(candidate, confidence=confidence)
