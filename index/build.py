@@ -36,7 +36,7 @@ from index.registration_settings import settings_of
 from index.sources import MapItem, read_source
 from index.store import MapIndex, write_index_dir
 from index.verification_settings import MANIFEST_KEY as VERIFICATION_KEY
-from index.verification_settings import manifest_verify_k
+from index.verification_settings import check_verification
 from model.errors import PointCountError
 from model.io import read_scan
 from model.preprocess import PrepareConfig, prepare
@@ -111,6 +111,8 @@ def build_index(map_dir: str | Path, out_dir: str | Path, encoder: EncoderLike, 
         A summary: count, kind, kind_reason, layout, encoded, resumed, timings and throughput,
         and for a recorded drive its description (``drive``: sensor, poses, keyframes).
     """
+    if verification is not None:  # refuse, before any encoding, what could not be read back
+        check_verification(verification)
     Path(out_dir).resolve().parent.mkdir(parents=True, exist_ok=True)  # a new index may need its parent
     with writer_lock(out_dir, "build"):
         t0 = time.perf_counter()
@@ -474,7 +476,6 @@ def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: 
         if drives:
             manifest["drives"] = drives
         if verification is not None:
-            manifest_verify_k({VERIFICATION_KEY: verification}, str(target))  # refuse what could not be read back
             manifest[VERIFICATION_KEY] = dict(verification)
         if drives or verification is not None:
             write_manifest(staged, manifest)

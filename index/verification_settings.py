@@ -51,10 +51,27 @@ def manifest_verify_k(manifest: dict, where: str = "index") -> int:
     entry = manifest.get(MANIFEST_KEY)
     if entry is None:
         return DEFAULT_VERIFY_K
-    if not isinstance(entry, dict) or set(entry) != {"verify_k"} or not _is_depth(entry["verify_k"]):
+    if not _is_entry(entry):
         raise IndexCorruptError(f"{where}: manifest {MANIFEST_KEY!r} must be {{\"verify_k\": N}} with N a whole "
                                 f"number in 1..{MAX_VERIFY_K}, found {entry!r}; fix it or rebuild the index")
     return int(entry["verify_k"])
+
+
+def check_verification(entry: Any) -> None:
+    """Refuse a ``verification`` entry to write that :func:`manifest_verify_k` would not read back.
+
+    Raises:
+        model.errors.ConfigError: naming what was found.
+    """
+    from model.errors import ConfigError
+
+    if not _is_entry(entry):
+        raise ConfigError(f"verification must be {{\"verify_k\": N}} with N a whole number in 1..{MAX_VERIFY_K}, "
+                          f"got {entry!r}")
+
+
+def _is_entry(entry: Any) -> bool:
+    return isinstance(entry, dict) and set(entry) == {"verify_k"} and _is_depth(entry["verify_k"])
 
 
 def _is_depth(value: Any) -> bool:

@@ -88,9 +88,10 @@ def test_build_records_it_add_and_remove_keep_it_and_an_old_map_verifies_10(far_
     assert manifest["count"] == 12 and manifest[MANIFEST_KEY] == {"verify_k": 25}
     with MapIndex.open(deep, expected_spec=None) as mi:
         assert mi.verify_k == 25
-    with pytest.raises(IndexCorruptError, match="must be"):  # nothing unreadable is written
-        build_index(far_scans, tmp_path / "bad", HistogramEncoder(), progress=False, workers=0,
-                    verification={"verify_k": 0})
+    for bad in ({"verify_k": 0}, {"verify_k": 25, "x": 1}, 25):  # nothing unreadable is written
+        with pytest.raises(ConfigError, match=r"verification must be \{\"verify_k\": N\} .* got"):
+            build_index(far_scans, tmp_path / "bad", HistogramEncoder(), progress=False, workers=0,
+                        verification=bad)
     assert not (tmp_path / "bad" / MANIFEST_FILE).exists()
 
 
