@@ -118,10 +118,10 @@ def support(inliers: float, fitness: float) -> float:
 
     Inliers alone pick wrong answers that are 90- or 180-degree flips on symmetric streets: the
     repeated facades give many feature inliers, but the rest of the scan does not overlap (low
-    fitness). The descriptor's same top 25 on four held-out sets, the best registration's pose
-    within 1 m and 5 deg, by inliers -> by inliers x fitness: seed-11 Livox 49 -> 51 of 63,
-    seed-12 Livox 32 -> 33 of 53, seed-12 HDL-64E 45 -> 47 of 54, real Livox Avia 165 -> 167 of
-    211; unchanged on seed-11 HDL-64E, VLP-16 and OS1-128 and on seed-11 Livox under SO(3).
+    fitness). Revisit protocol, held-out towns, + pose R@1 within 5 m, none / SO(3), inliers ->
+    support (``eval/revisit-support-small11``, ``-small12``): seed 11 all 93.8 / 92.2 -> 94.9 /
+    93.8, Livox 84.4 / 84.4 -> 89.1 / 85.9, VLP-16 SO(3) 93.8 -> 98.4; seed 12 all 86.6 / 89.4
+    -> 88.0 / 89.4, HDL-64E unrotated 87.0 -> 90.7. No row fell.
     """
     return float(inliers) * float(fitness)
 
