@@ -25,6 +25,7 @@ from registration import (
     RegistrationConfig,
     RegistrationInputError,
     limit_blas_threads,
+    support,  # the uncalibrated order's score; re-exported here, where the order is used
     verify_candidates,
 )
 from registration import prepare as prepare_registration
@@ -111,20 +112,6 @@ def confidence_of(inliers: int, fitness: float, calibration: dict) -> float:
 def is_uncalibrated(calibration: dict) -> bool:
     """Whether ``calibration`` is the default of a map never calibrated (:data:`DEFAULT_CALIBRATION`)."""
     return calibration.get("calibrated", True) is False
-
-
-def support(inliers: float, fitness: float) -> float:
-    """The uncalibrated order's score of a registration: its inliers weighed by its fitness (the
-    share of the query the alignment explains).
-
-    Inliers alone pick wrong answers that are 90- or 180-degree flips on symmetric streets: the
-    repeated facades give many feature inliers, but the rest of the scan does not overlap (low
-    fitness). Revisit protocol, held-out towns, + pose R@1 within 5 m, none / SO(3), inliers ->
-    support (``eval/revisit-support-small11``, ``-small12``): seed 11 all 93.8 / 92.2 -> 94.9 /
-    93.8, Livox 84.4 / 84.4 -> 89.1 / 85.9, VLP-16 SO(3) 93.8 -> 98.4; seed 12 all 86.6 / 89.4
-    -> 88.0 / 89.4, HDL-64E unrotated 87.0 -> 90.7. No row fell.
-    """
-    return float(inliers) * float(fitness)
 
 
 def check_verify_depth(verify_k: int, more_k: int) -> None:
@@ -220,6 +207,8 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
     if isinstance(query_points, PreparedQuery) and query_points.config is not None:
         check_same_clouds(query_points.config, entries, where)
     cal = calibration or DEFAULT_CALIBRATION
+    if is_uncalibrated(cal):  # refine the candidate this map's order puts first (by support)
+        cfg = replace(cfg, fine_order="support")
     prepared = query_points if isinstance(query_points, PreparedQuery) else prepare_query(query_points, cfg)
     query = prepared.cloud
     if query is None:

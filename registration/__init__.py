@@ -13,6 +13,7 @@ from registration.verify import (
     limit_blas_threads,
     prepare,
     register,
+    support,
     verify_candidates,
 )
 
@@ -25,5 +26,6 @@ __all__ = [
     "prepare",
     "prepare_for_registration",
     "register",
+    "support",
     "verify_candidates",
 ]

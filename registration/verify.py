@@ -62,6 +62,14 @@ class RegistrationConfig:
             three was the same pose on every query of bench/registration.py and ~25% less
             verification time (the others' inliers move by at most 2 between their global and
             refined transforms).
+        fine_order: which candidates ``fine_candidates`` picks: ``"inliers"``, the most global
+            inliers (what a calibrated map's confidence was fitted on), or ``"support"``, the
+            highest :func:`support` of the global estimate, each candidate scored first (the
+            order an uncalibrated map answers in: refining its first candidate gives the pose
+            answered; with ``"inliers"`` the pose of a candidate ranked first by support was
+            often its rough global one, measured as 87.2 -> 84.8% of real Livox keyframes
+            localised within 1 m and 5 deg). The scoring costs one fitness pass more per
+            refined candidate.
         early_exit_inliers: in :func:`verify_candidates`, stop after the first candidate (in
             the order given, i.e. the descriptor's rank) whose global estimate has at least
             this many inliers; the candidates after it are not registered and come back with
@@ -98,6 +106,7 @@ class RegistrationConfig:
     fine_min_inliers: int = 5
     fitness_distance: float | None = None
     fine_candidates: int | None = 1
+    fine_order: str = "inliers"
     early_exit_inliers: int | None = None
     seed: int = 0
     level_min_tilt: float | None = None
@@ -123,10 +132,27 @@ class RegistrationConfig:
             raise RegistrationInputError(
                 f"level_min_tilt must be None or 0-180 degrees, got {self.level_min_tilt}"
             )
+        if self.fine_order not in FINE_ORDERS:
+            raise RegistrationInputError(f"fine_order must be one of {', '.join(FINE_ORDERS)}, got {self.fine_order!r}")
         if self.early_exit_inliers is not None and self.early_exit_inliers < 1:
             raise RegistrationInputError(
                 f"early_exit_inliers must be None or at least 1, got {self.early_exit_inliers}"
             )
+
+
+FINE_ORDERS = ("inliers", "support")
+
+
+def support(inliers: float, fitness: float) -> float:
+    """A registration's inliers weighed by its fitness (the share of the query's points the
+    alignment explains): the score an uncalibrated map orders its candidates by
+    (``index.verification``) and, with ``fine_order="support"``, refines the first of.
+
+    Inliers alone pick wrong answers that are 90- or 180-degree flips on symmetric streets: the
+    repeated facades give many feature inliers, but the rest of the scan does not overlap (low
+    fitness). The figures are in the CHANGELOG (issue 11, "support") and ``eval/revisit-support-*``.
+    """
+    return float(inliers) * float(fitness)
 
 
 @dataclass(frozen=True)
@@ -369,15 +395,28 @@ def verify_candidates(
                 if stages[-1][0].inliers >= cfg.early_exit_inliers:
                     break
         done = len(stages)
-        order = sorted(range(done), key=lambda i: -stages[i][0].inliers)
+        coarse = None
+        if cfg.fine_order == "support" and cfg.fine_candidates is not None:
+            # score every global estimate first: the fine step goes to the best supported
+            coarse = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=False), list(range(done)))
+            order = sorted(range(done), key=lambda i: (-support(coarse[i].inliers, coarse[i].fitness),
+                                                       -coarse[i].inliers, i))
+        else:
+            order = sorted(range(done), key=lambda i: -stages[i][0].inliers)
         fine = set(order if cfg.fine_candidates is None else order[: cfg.fine_candidates])
         if gicp_future:
             q._cache.setdefault(f"gicp:{GICP_NEIGHBOURS}", gicp_future[0].result())
         if cfg.fine_method != "none" and fine:
             prepare_target(q, cfg.fine_method, backend=cfg.fine_backend,
                            max_correspondence_distance=_fine_distance(cfg))
-        results = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=i in fine),
-                      list(range(done)))
+        if coarse is None:
+            results = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=i in fine),
+                          list(range(done)))
+        else:
+            again = sorted(fine)
+            refined = dict(zip(again, run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=True),
+                                          again), strict=True))
+            results = [refined.get(i, coarse[i]) for i in range(done)]
     results += [
         RegistrationResult(np.eye(4), 0.0, 0, float("inf"), 0, 0.0,
                            {"features": 0.0, "global": 0.0, "fine": 0.0, "score": 0.0},

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -75,7 +76,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         k: how many of each list are registered and re-ordered.
         config: :class:`registration.RegistrationConfig` for every scan (default: the service's,
             per sensor profile: :func:`registration_config_for` of the candidate's profile, the
-            query prepared with its candidates' settings).
+            query prepared with its candidates' settings, the fine step on the first by
+            support as an uncalibrated map's ``fine_order``).
         trusted_inliers: the best registration's inliers from which its pose orders
             ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
         pools: per query, every scan it may be answered with (the protocol's candidates): where
@@ -117,8 +119,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         if config is not None:
             return config
         p = scans[i].profile
-        if p not in by_profile:
-            by_profile[p] = registration_config_for(p)
+        if p not in by_profile:  # refined as an uncalibrated map refines: its first by support
+            by_profile[p] = replace(registration_config_for(p), fine_order="support")
         return by_profile[p]
     from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of, support
     from model.sensors import names_a_sensor, verify_depth

@@ -321,3 +321,27 @@ def replace_conf(candidate, confidence):
     from dataclasses import replace
 
     return replace(candidate, confidence=confidence)
+
+
+def test_an_uncalibrated_map_refines_its_first_by_support_a_calibrated_one_its_most_inliers(kitti_even, monkeypatch):
+    """The fine step goes to the candidate the map's order will put first: by support where
+    the map was never calibrated (``fine_order="support"``), by global inliers where it was."""
+    import index.verification as verification
+    from index.verification import DEFAULT_CALIBRATION
+
+    orders: list[str] = []
+    real = verification.verify_candidates
+
+    def spy(query, clouds, cfg, **kw):
+        orders.append(cfg.fine_order)
+        return real(query, clouds, cfg, **kw)
+
+    monkeypatch.setattr(verification, "verify_candidates", spy)
+    idx_dir, items = kitti_even
+    points = read_scan(items[5].path, "kitti")[:, :3]
+    with MapIndex.open(idx_dir, expected_spec=None) as mi:
+        plain = verify(mi, points, [4, 6, 2])
+        assert set(orders) == {"support"} and plain.best.id in (4, 6)
+        orders.clear()
+        fitted = verify(mi, points, [4, 6, 2], calibration={**DEFAULT_CALIBRATION, "calibrated": True})
+        assert set(orders) == {"inliers"} and fitted.best.id in (4, 6)

@@ -139,8 +139,30 @@ def test_only_fine_candidates_are_refined_and_early_exit_skips_the_rest(clouds):
     assert [r.inliers for r in none] == [r.inliers for r in top1]
 
 
+def test_support_order_refines_the_best_supported_global_estimate(clouds):
+    """``fine_order="support"``: every global estimate is scored, the one with the highest
+    inliers x fitness is refined exactly as when all are, the others are their unrefined scores."""
+    from registration import support
+
+    q, cands = clouds
+    cands = cands[::-1]  # the best candidate last: the choice is not the list's order
+    coarse = verify_candidates(q, cands, RegistrationConfig(fine_method="none"))
+    every = verify_candidates(q, cands, RegistrationConfig(fine_candidates=None))
+    chosen = verify_candidates(q, cands, RegistrationConfig(fine_order="support"))
+    best = max(range(len(coarse)), key=lambda i: support(coarse[i].inliers, coarse[i].fitness))
+    assert [r.refined for r in chosen] == [i == best for i in range(len(cands))]
+    np.testing.assert_array_equal(chosen[best].transform, every[best].transform)
+    assert (chosen[best].inliers, chosen[best].fitness) == (every[best].inliers, every[best].fitness)
+    for i, (a, b) in enumerate(zip(chosen, coarse, strict=True)):
+        if i != best:
+            np.testing.assert_array_equal(a.transform, b.transform)
+            assert (a.inliers, a.fitness, a.rmse) == (b.inliers, b.fitness, b.rmse)
+    assert support(12, 0.5) == 6.0
+
+
 @pytest.mark.parametrize("bad", [{"fine_candidates": -1}, {"early_exit_inliers": 0},
-                                 {"level_min_tilt": -1.0}, {"level_min_tilt": float("nan")}])
+                                 {"level_min_tilt": -1.0}, {"level_min_tilt": float("nan")},
+                                 {"fine_order": "fitness"}])
 def test_bad_cascade_settings_are_refused(bad):
     with pytest.raises(RegistrationInputError, match=next(iter(bad))):
         RegistrationConfig(**bad)
