@@ -44,6 +44,7 @@ from registration import (  # noqa: E402
     limit_blas_threads,
     prepare,
     register,
+    support,
     verify_candidates,
 )
 
@@ -205,10 +206,14 @@ def main() -> None:
         "default (top 1 refined), 1 thread": (cfg, 1, "yaw180"),
         "default on small_gicp, 1 thread": (variants["GICP on small_gicp"], 1, "yaw180"),
         "default (top 1 refined), 2 threads": (cfg, 2, "yaw180"),
+        # an uncalibrated map: every global estimate scored, the best supported one refined
+        "support order (uncalibrated map), 2 threads": (dataclasses.replace(cfg, fine_order="support"), 2, "yaw180"),
         "default on small_gicp, 2 threads": (variants["GICP on small_gicp"], 2, "yaw180"),
         # the service computes the query's features beside the encoder: what is left after the search
         "default, query features before, 1 thread": (cfg, 1, "yaw180+prepared"),
         "default, query features before, 2 threads": (cfg, 2, "yaw180+prepared"),
+        "support order, query features before, 2 threads": (
+            dataclasses.replace(cfg, fine_order="support"), 2, "yaw180+prepared"),
         "default, 2 threads, SO(3) query": (cfg, 2, "so3"),
         "levelled grid, 2 threads, SO(3) query": (variants["GICP, levelled grid"], 2, "so3"),
         "early exit at 40 inliers, 1 thread": (
@@ -247,7 +252,10 @@ def main() -> None:
             feat_q.append(0.0 if before else res[0].stages_ms["features"])
             for k in sums:
                 sums[k].append(sum(r.stages_ms[k] for r in res))
-            best = max(range(len(res)), key=lambda j: (res[j].inliers, res[j].fitness))
+            if vcfg.fine_order == "support":  # the answer an uncalibrated map gives
+                best = max(range(len(res)), key=lambda j: (support(res[j].inliers, res[j].fitness), res[j].inliers))
+            else:
+                best = max(range(len(res)), key=lambda j: (res[j].inliers, res[j].fitness))
             bs, bf = keys[best]
             # transform: query (turned) points -> candidate frame
             truth = np.linalg.inv(poses[bs][bf]) @ poses[s][0] @ np.linalg.inv(m)
