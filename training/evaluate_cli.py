@@ -114,6 +114,7 @@ def run(args: argparse.Namespace) -> dict:
         raise ConfigError("expected --data DIR or --kitti ROOT (or both), found neither")
 
     methods = [build_method(m, _weights_for(args, m, models), args.tag) for m in models]
+    methods += [build_method("rprnet", w, Path(w).stem) for w in args.extra_weights]
     results: dict = {"seed": args.seed, "protocol": {"top_k": 25, "match_radius_m": 25.0}}
     if args.data is not None:
         test_sets = load_eval_runs(args.data)
@@ -288,8 +289,8 @@ def parser() -> argparse.ArgumentParser:
                    help="RPR-Net checkpoint, or 'seeded' for the untrained network (default: packaged weights, else seeded init); "
                         "PointNetVLAD's when it is the only learned model")
     p.add_argument("--extra-weights", action="append", default=[], metavar="CHECKPOINT",
-                   help="revisit protocol: also evaluate RPR-Net with these weights in the same run, as "
-                        "rprnet-<file stem> (repeatable), e.g. new weights beside the packaged ones")
+                   help="also evaluate RPR-Net with these weights in the same run, as rprnet-<file stem> "
+                        "(repeatable, either protocol), e.g. new weights beside the packaged ones")
     p.add_argument("--baseline-weights", default=None, help="PointNetVLAD checkpoint (default: the packaged one trained on the simulated town)")
     p.add_argument("--rotation", action="append", default=None,
                    help="none, yaw:DEG, so3 or sweep; repeat or comma-separate "

@@ -297,6 +297,21 @@ def test_cli_writes_the_report(tmp_path, capsys):
     assert "| scancontext |" in capsys.readouterr().out
 
 
+def test_cli_evaluates_extra_weights_beside_the_models_on_the_pointnetvlad_protocol(tmp_path):
+    """``--extra-weights`` adds RPR-Net with those weights as ``rprnet-<stem>`` (it was once
+    read by the revisit protocol only, and silently left out here)."""
+    from model.encoder import DEFAULT_WEIGHTS
+    from training.evaluate_cli import main
+
+    data = _write_dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    assert main(["--data", str(data), "--model", "scancontext", "--extra-weights", str(DEFAULT_WEIGHTS),
+                 "--rotation", "none", "--out", str(out)]) == 0
+    models = json.loads((out / "results.json").read_text())["models"]
+    assert set(models) == {"scancontext", f"rprnet-{DEFAULT_WEIGHTS.stem}"}
+    assert models[f"rprnet-{DEFAULT_WEIGHTS.stem}"]["settings"]["none"]["n_queries_evaluated"] == 6 * 4
+
+
 def test_cli_refuses_bad_arguments(tmp_path, capsys):
     from training.evaluate_cli import expand_rotations, main
 
