@@ -9,6 +9,10 @@
 # decay down to ~3.5 clouds/s. It checkpoints (last.pt), so `--resume` continues where it stopped.
 # Status: one run, 2026-12-18, reached epoch ~52 (triplet loss 0.16-0.17, 4-8 clouds/s at load
 # 3-6) when its machine was reset; its checkpoints were lost and it was never evaluated.
+# 2026-12-22, on a machine giving 2-3.6 clouds/s: run with --set optim.epochs=28 --set
+# "optim.lr_milestones=[18,24]" --set optim.val_every=7 --set optim.max_wall_minutes=92, so that
+# the decays happen within the budget; 75 min, measured in model/weights/MODEL_CARD.md (third
+# run): no better than the packaged weights, not shipped.
 out_dir: runs/cpu-scans-long
 model: rprnet
 data:
