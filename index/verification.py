@@ -25,14 +25,14 @@ from registration import (
     RegistrationConfig,
     RegistrationInputError,
     limit_blas_threads,
-    support,  # the uncalibrated order's score; re-exported here, where the order is used
+    support_order,
     verify_candidates,
 )
 from registration import prepare as prepare_registration
 
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py); their candidates
-# are ordered by support (inliers x fitness, :func:`support`). Calibrate a map to replace both by
+# are ordered by support (inliers x fitness, :func:`registration.support`). Calibrate a map to replace both by
 # its own fit.
 # Where the top verify_k leave a query unknown, the search's candidates up to this rank are
 # registered too (verify's more_ids; 0: never). Measured with `python -m training.calibration_eval
@@ -318,7 +318,8 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     if is_uncalibrated(calibration):
         # a map never calibrated: by support (inliers x fitness); the status is still judged on
         # the inlier logistic of the candidate that comes first
-        out.sort(key=lambda v: (-support(v.inliers, v.fitness), -v.inliers, v.rank_before))
+        out.sort(key=lambda v: v.rank_before)  # the search's order breaks ties
+        out = [out[i] for i in support_order([v.inliers for v in out], [v.fitness for v in out])]
     else:
         # by confidence (a calibrated model weighs inliers with the other evidence), then inliers
         out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))

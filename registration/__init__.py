@@ -14,6 +14,7 @@ from registration.verify import (
     prepare,
     register,
     support,
+    support_order,
     verify_candidates,
 )
 
@@ -27,5 +28,6 @@ __all__ = [
     "prepare_for_registration",
     "register",
     "support",
+    "support_order",
     "verify_candidates",
 ]

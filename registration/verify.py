@@ -9,7 +9,7 @@ place-recognition answer with the query's features and search structures built o
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -153,6 +153,12 @@ def support(inliers: float, fitness: float) -> float:
     fitness). The figures are in the CHANGELOG (issue 11, "support") and ``eval/revisit-support-*``.
     """
     return float(inliers) * float(fitness)
+
+
+def support_order(inliers: Sequence[float], fitness: Sequence[float]) -> list[int]:
+    """Positions of registrations by :func:`support`, then inliers, then position (the
+    candidates' rank before): the order of an uncalibrated map's verified answer."""
+    return sorted(range(len(inliers)), key=lambda i: (-support(inliers[i], fitness[i]), -inliers[i], i))
 
 
 @dataclass(frozen=True)
@@ -399,8 +405,7 @@ def verify_candidates(
         if cfg.fine_order == "support" and cfg.fine_candidates is not None:
             # score every global estimate first: the fine step goes to the best supported
             coarse = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=False), list(range(done)))
-            order = sorted(range(done), key=lambda i: (-support(coarse[i].inliers, coarse[i].fitness),
-                                                       -coarse[i].inliers, i))
+            order = support_order([r.inliers for r in coarse], [r.fitness for r in coarse])
         else:
             order = sorted(range(done), key=lambda i: -stages[i][0].inliers)
         fine = set(order if cfg.fine_candidates is None else order[: cfg.fine_candidates])

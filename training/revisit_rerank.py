@@ -3,8 +3,9 @@
 What ``POST /localize`` does with ``verify=true``, on the revisit protocol's own candidates:
 the query scan and each of its top ``k`` candidate scans (both turned as the rotation setting
 turns them) are registered (:func:`registration.verify_candidates`, the service's settings),
-and the ``k`` are re-ordered by support (inliers x fitness, :func:`index.verification.support`),
-then inliers, then descriptor rank: the order of an uncalibrated map's answer. Ranks beyond ``k`` keep the descriptor's order, so
+and the ``k`` are re-ordered by support (inliers x fitness, :func:`registration.support`), then
+inliers, then descriptor rank: the order of an uncalibrated map's answer
+(:func:`registration.support_order`). Ranks beyond ``k`` keep the descriptor's order, so
 recall@k and beyond are unchanged and recall@1 after re-ranking is bounded by recall@k before.
 
 A second order, ``found_near``, is what a robot wants on top once the pose is verified: the
@@ -122,8 +123,9 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         if p not in by_profile:  # refined as an uncalibrated map refines: its first by support
             by_profile[p] = replace(registration_config_for(p), fine_order="support")
         return by_profile[p]
-    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of, support
+    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of
     from model.sensors import names_a_sensor, verify_depth
+    from registration import support, support_order
 
     def k_of(i: int) -> int:
         """Candidates query ``i`` registers first."""
@@ -184,7 +186,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         n = min(ki, depth)
         scores = (inliers, fitness, transforms)
         register(i, cand, range(n), scores)
-        best = _support_order(inliers[:n], fitness[:n])[0] if n else 0
+        best = support_order(inliers[:n], fitness[:n])[0] if n else 0
         if more_k > ki and depth > n and \
                 confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
             # unknown on the first k: the next candidates too, as the service's verify_more_k
@@ -192,7 +194,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             n = depth
         head, tail = cand[:n], cand[n:]
         inliers, fitness = inliers[:n], fitness[:n]
-        order = _support_order(inliers, fitness)
+        order = support_order(inliers, fitness)
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -support(inliers[order[0]], fitness[order[0]])
         ranked = head[order]
@@ -215,14 +217,6 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         bar.update(1)
     bar.close()
     return Reranked(out, top1, pose_error, near)
-
-
-def _support_order(inliers: np.ndarray, fitness: np.ndarray) -> list[int]:
-    """Positions by :func:`index.verification.support` (inliers x fitness), then inliers, then
-    descriptor rank: the order of an uncalibrated map's verified answer."""
-    from index.verification import support
-
-    return sorted(range(len(inliers)), key=lambda j: (-support(inliers[j], fitness[j]), -inliers[j], j))
 
 
 def registration_config_for(profile: str | None):

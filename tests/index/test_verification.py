@@ -288,7 +288,8 @@ def test_an_uncalibrated_map_ranks_by_inliers_times_fitness_a_calibrated_one_by_
     fitted (``calibrated``) keeps ordering by its confidence: entry 0 first."""
     from dataclasses import replace
 
-    from index.verification import DEFAULT_CALIBRATION, rescore, support
+    from index.verification import DEFAULT_CALIBRATION, rescore
+    from registration import support
 
     assert support(40, 0.2) == 8.0 and support(25, 0.8) == 20.0
     records = {0: _record(0, 0.0), 1: _record(1, 30.0)}
