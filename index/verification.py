@@ -32,8 +32,8 @@ from registration import prepare as prepare_registration
 
 # Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
 # (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py); their candidates
-# are ordered by support (inliers x fitness, :func:`registration.support`). Calibrate a map to replace both by
-# its own fit.
+# are ordered by support (inliers x fitness, :func:`registration.support`). Calibrate a map to
+# replace both by its own fit.
 # Where the top verify_k leave a query unknown, the search's candidates up to this rank are
 # registered too (verify's more_ids; 0: never). Measured with `python -m training.calibration_eval
 # --more-k 25` on two held-out towns (CHANGELOG): R@1 after verification 84.8 -> 91.6 and
