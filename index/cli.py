@@ -375,23 +375,22 @@ def _query(args) -> int:
     encoder = load_encoder(args.weights)
     with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
                        expected_weights_digest=encoder.weights_digest) as idx:
-        if args.verify_k is None:
-            args.verify_k = idx.verify_k
+        verify_k = idx.verify_k if args.verify_k is None else args.verify_k
         more_k = DEFAULT_VERIFY_MORE_K if args.verify_more_k is None else args.verify_more_k
-        if args.verify_more_k is None and more_k <= args.verify_k:
+        if args.verify_more_k is None and more_k <= verify_k:
             more_k = 0  # the default deeper pass reaches no further than this map's depth
-        check_verify_depth(args.verify_k, more_k)
+        check_verify_depth(verify_k, more_k)
         points = read_scan(args.scan, args.format or format_from_suffix(args.scan))
         cloud = prepare(points, idx.prepare_config)
         descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)
-        scores, ids = idx.search(descriptor, max(args.k, 0 if args.no_verify else max(args.verify_k, more_k)))
+        scores, ids = idx.search(descriptor, max(args.k, 0 if args.no_verify else max(verify_k, more_k)))
         hits = [(float(s), r) for s, r in zip(scores[0], idx.metadata(ids[0]), strict=True) if r is not None]
         verdict = None
         if not args.no_verify and idx.has_clouds:
             from index.verification import verify
 
-            verdict = verify(idx, points, [r.id for _, r in hits[:args.verify_k]],
-                             calibration=idx.calibration, more_ids=[r.id for _, r in hits[args.verify_k:more_k]])
+            verdict = verify(idx, points, [r.id for _, r in hits[:verify_k]],
+                             calibration=idx.calibration, more_ids=[r.id for _, r in hits[verify_k:more_k]])
             score_of = {r.id: s for s, r in hits}
             rec_of = {r.id: r for _, r in hits}
             added = [v.id for v in verdict.candidates if v.id not in rec_of]  # found at the verified pose
