@@ -57,6 +57,15 @@ def manifest_verify_k(manifest: dict, where: str = "index") -> int:
     return int(entry["verify_k"])
 
 
+def map_verify_k(map_index: Any) -> int:
+    """The depth ``map_index``'s queries verify by default: its ``verify_k``
+    (``MapIndex.verify_k``), or :data:`DEFAULT_VERIFY_K` for a map object without one (a stand-in
+    plugged into the service's dependencies, as :func:`index.verification.map_registration_config`
+    allows for the registration settings)."""
+    k: Any = getattr(map_index, "verify_k", None)
+    return int(k) if _is_depth(k) else DEFAULT_VERIFY_K
+
+
 def check_verification(entry: Any) -> None:
     """Refuse a ``verification`` entry to write that :func:`manifest_verify_k` would not read back.
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, Query, Request
 
+from index.verification_settings import map_verify_k
 from model.errors import RprError
 from model.spec import DESCRIPTOR_SPEC
 from service.answers import Verified, answer_of, verify_matches
@@ -145,7 +146,7 @@ async def localize(request: Request, index: IndexDep, batcher: BatcherDep, encod
                    verify: bool = _VERIFY, verify_k: int | None = _VERIFY_K,
                    verify_more_k: int | None = _VERIFY_MORE_K) -> Localization:
     t0 = time.perf_counter()
-    verify_k = index.verify_k if verify_k is None else verify_k
+    verify_k = map_verify_k(index) if verify_k is None else verify_k
     more_k = _more_k(settings, verify_k, verify_more_k)
     scans = await read_scans(request, settings.max_body_bytes, max_files=1)
     scan = await rt.run(prepare_scan, scans[0][1], fmt, preprocessed, settings.max_points,
@@ -175,7 +176,7 @@ async def localize_batch(request: Request, index: IndexDep, batcher: BatcherDep,
                          verify_k: int | None = _VERIFY_K,
                          verify_more_k: int | None = _VERIFY_MORE_K) -> BatchLocalization:
     t0 = time.perf_counter()
-    verify_k = index.verify_k if verify_k is None else verify_k
+    verify_k = map_verify_k(index) if verify_k is None else verify_k
     more_k = _more_k(settings, verify_k, verify_more_k)
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise BadRequestError("/localize/batch expects a multipart form with one file per scan")

@@ -122,3 +122,14 @@ def test_the_cli_records_the_sensors_depth_or_the_one_asked_and_query_uses_it(fa
     assert cli.main(["build", str(far_scans), "--out", str(tmp_path / "x"), "--verify-k", "0"]) != 0
     assert "verify_k must be a whole number of candidates in 1..50, got 0" in capsys.readouterr().err
     shutil.rmtree(tmp_path / "x", ignore_errors=True)
+
+
+def test_a_map_object_without_a_depth_verifies_the_default():
+    """A stand-in index (the service's dependencies may be overridden) needs no ``verify_k``."""
+    from types import SimpleNamespace
+
+    from index.verification_settings import map_verify_k
+
+    assert map_verify_k(SimpleNamespace()) == 10
+    assert map_verify_k(SimpleNamespace(verify_k=25)) == 25
+    assert map_verify_k(SimpleNamespace(verify_k="25")) == 10 and map_verify_k(SimpleNamespace(verify_k=0)) == 10
