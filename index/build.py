@@ -35,6 +35,7 @@ from index.records import SubmapRecord
 from index.registration_settings import settings_of
 from index.sources import MapItem, read_source
 from index.store import MapIndex, write_index_dir
+from index.calibration_state import CALIBRATION_KEY
 from index.verification_settings import MANIFEST_KEY as VERIFICATION_KEY
 from index.verification_settings import check_verification
 from model.errors import PointCountError
@@ -167,7 +168,7 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
                                 expected_weights_digest=encoder.weights_digest, mmap=False)
         try:
             manifest = current.manifest
-            prepare_config = prepare_config or PrepareConfig(**manifest.get("preprocess", {}))
+            prepare_config = prepare_config or PrepareConfig.from_dict(manifest.get("preprocess", {}))
             stored_registration = current.registration_config
             if registration_config is not None and settings_of(registration_config) != settings_of(stored_registration):
                 raise IndexMismatchError(
@@ -219,13 +220,15 @@ def add_to_index(index_dir: str | Path, more_dir: str | Path, encoder: EncoderLi
                                kind_requested=manifest.get("kind_requested"), clouds=clouds,
                                drives=manifest.get("drives", []) + ([drive] if drive else []),
                                registration=settings_of(registration_config),
-                               verification=manifest.get(VERIFICATION_KEY))
+                               verification=manifest.get(VERIFICATION_KEY),
+                               calibration=manifest.get(CALIBRATION_KEY))
         shutil.rmtree(work_dir_for(index_dir), ignore_errors=True)
         shutil.rmtree(scan_dir_for(index_dir), ignore_errors=True)
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "layout": layout,
                 "added": len(fresh), "skipped": present, "count": len(records),
                 "kind": kind, "kind_reason": switch[1] if switch else "kept",
-                "ids": [int(ids[0]), int(ids[-1])] if len(ids) else [], **stats}
+                "ids": [int(ids[0]), int(ids[-1])] if len(ids) else [],
+                "calibration_kept": CALIBRATION_KEY in manifest, **stats}
 
 
 def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
@@ -275,9 +278,10 @@ def remove_from_index(index_dir: str | Path, ids: Iterable[int]) -> dict:
                                preprocess=manifest.get("preprocess", {}),
                                kind_requested=manifest.get("kind_requested"), clouds=clouds,
                                drives=manifest.get("drives"), registration=registration,
-                               verification=manifest.get(VERIFICATION_KEY))
+                               verification=manifest.get(VERIFICATION_KEY),
+                               calibration=manifest.get(CALIBRATION_KEY))
         return {"index_dir": str(index_dir), "index_id": new_manifest["index_id"], "removed": len(drop),
-                "count": len(kept_records), "kind": kind}
+                "count": len(kept_records), "kind": kind, "calibration_kept": CALIBRATION_KEY in manifest}
 
 
 def encode_items(items: list[MapItem], encoder: EncoderLike, work_dir: Path, *, batch_size: int = 16,
@@ -464,20 +468,25 @@ def _record(submap_id: int, it: MapItem) -> SubmapRecord:
 def _commit(target: Path, index, records: list[SubmapRecord], *, encoder, kind: str, params: dict,
             next_id: int, sources: list[str], preprocess: dict, kind_requested: str | None,
             clouds: CloudWriter | None = None, drives: list[dict] | None = None,
-            registration: dict | None = None, verification: dict | None = None) -> dict:
+            registration: dict | None = None, verification: dict | None = None,
+            calibration: dict | None = None) -> dict:
     staged = staging_dir(target)
     try:
         manifest = write_index_dir(staged, index, records, spec=encoder.spec, encoder_config=encoder.config,
                                    weights_digest=encoder.weights_digest, kind=kind, params=params,
                                    next_id=next_id, sources=sources, preprocess=preprocess,
                                    kind_requested=kind_requested, clouds=clouds, registration=registration)
-        # neither is part of the index id: what the recorded drives were (sensor, poses,
-        # keyframes), and how deep a query verifies by default
+        # none is part of the index id: what the recorded drives were (sensor, poses,
+        # keyframes), how deep a query verifies by default, and the confidence model (kept
+        # across add and remove: it was fit on the same sensor and kind of place, and a map
+        # that lost it would answer with the uncalibrated default; `info` says it predates the change)
         if drives:
             manifest["drives"] = drives
         if verification is not None:
             manifest[VERIFICATION_KEY] = dict(verification)
-        if drives or verification is not None:
+        if calibration is not None:
+            manifest[CALIBRATION_KEY] = dict(calibration)
+        if drives or verification is not None or calibration is not None:
             write_manifest(staged, manifest)
         replace_dir(staged, target)
     finally:

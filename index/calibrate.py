@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from index import kinds
+from index.calibration_state import CALIBRATION_KEY, stamped
 from index.confidence import FEATURES, Scored, candidate_features, fit_logistic_model, out_of_fold
 from index.errors import IndexError_
 from index.lock import writer_lock
@@ -88,7 +89,8 @@ def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m
         finally:
             mi.close()
         manifest = json.loads((index_dir / MANIFEST_FILE).read_text())
-        manifest["calibration"] = summary["calibration"]
+        summary["calibration"] = stamped(summary["calibration"], manifest)
+        manifest[CALIBRATION_KEY] = summary["calibration"]
         tmp = index_dir / f".{MANIFEST_FILE}.tmp"
         tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         with open(tmp, "rb") as f:

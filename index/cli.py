@@ -293,7 +293,13 @@ def _add(args) -> int:
           f"{s['count']} in all, id {s['index_id']}" if s["added"] else
           f"nothing added ({s['skipped']} already present); {s['count']} in all")
     _print_too_sparse(s)
+    _print_calibration_kept(s, args.index_dir)
     return 0
+
+
+def _print_calibration_kept(summary: dict, index_dir) -> None:
+    if summary["calibration_kept"]:
+        print(f"kept the map's calibration, fit before this change; `rpr-index calibrate {index_dir}` refits it")
 
 
 def parse_ids(tokens: list[str]) -> list[int]:
@@ -319,10 +325,12 @@ def _remove(args) -> int:
 
     s = remove_from_index(args.index_dir, parse_ids(args.ids))
     print(f"removed {s['removed']} submaps; {s['count']} remain, id {s['index_id']}")
+    _print_calibration_kept(s, args.index_dir)
     return 0
 
 
 def _info(args) -> int:
+    from index.calibration_state import describe as describe_calibration
     from index.store import MapIndex
 
     with MapIndex.open(args.index_dir, expected_spec=None, verify=False) as idx:
@@ -343,6 +351,7 @@ def _info(args) -> int:
         ("registration", f"max_range {info['registration']['max_range']} m, voxel {info['registration']['voxel']} m"
                          + ("" if info["registration"]["recorded"] else " (not recorded: built before; defaults)")),
         ("verify_k", f"{info['verify_k']} candidates verified by default"),
+        ("calibration", describe_calibration(info["calibration"], info["count"])),
     ]
     for key, value in rows:
         print(f"{key:<15} {value}")

@@ -20,6 +20,7 @@ from index import kinds
 from index.browse import MapBrowser
 from index.clouds import CloudReader, StoredCloud
 from index.errors import IndexCorruptError, IndexMismatchError
+from index.calibration_state import calibration_state
 from index.manifest import (
     check_compatible,
     make_manifest,
@@ -130,7 +131,7 @@ class MapIndex:
     @property
     def prepare_config(self) -> PrepareConfig:
         """The preprocessing the map's scans went through; queries must go through the same."""
-        return PrepareConfig(**self.manifest.get("preprocess", {}))
+        return PrepareConfig.from_dict(self.manifest.get("preprocess", {}))
 
     @property
     def registration_config(self) -> RegistrationConfig:
@@ -272,6 +273,7 @@ class MapIndex:
             # the settings of the stored clouds; "recorded": False for an index built before them
             "registration": {**settings_of(self._registration), "recorded": MANIFEST_KEY in m},
             "verify_k": self._verify_k,  # candidates a query verifies by default
+            "calibration": calibration_state(m),
         }
 
 

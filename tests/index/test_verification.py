@@ -267,6 +267,7 @@ def test_calibrate_on_real_revisits_stores_a_threshold(tmp_path):
     assert summary["precision_matched"] is None or summary["precision_matched"] >= 0.9
     with MapIndex.open(tmp_path / "idx", expected_spec=None) as mi:  # checksums still hold
         assert mi.manifest["calibration"]["samples"] == summary["queries"]
+        assert mi.info()["calibration"] == {"calibrated": True, "current": True, "fit_count": mi.info()["count"]}
 
 
 def test_calibrate_refuses_an_index_without_clouds(small_map, tmp_path):
