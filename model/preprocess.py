@@ -14,9 +14,10 @@ only what a rotation about the sensor leaves unchanged:
   fixed point of least squares on its inliers, so the plane is the same wherever it started;
 - the voxel grid is laid in the cloud's own frame, anchored at the sensor: with
   ``gravity="known"`` the up axis and the principal horizontal direction of the ground-free
-  cloud (a yaw fixes nothing else), with ``gravity="unknown"`` its three principal axes, each
-  signed by the skew of the cloud along it. The frame turns with the cloud, so each voxel holds
-  the same points;
+  cloud (a yaw fixes nothing else); with ``gravity="unknown"`` the normal of the ground plane
+  it removed and the principal direction across it, or, where no plane was removed, its three
+  principal axes; each principal axis signed by the skew of the cloud along it. The frame
+  turns with the cloud, so each voxel holds the same points;
 - the ``n_points`` voxels kept are those whose key *in that frame* hashes lowest (a seeded
   pseudo-random choice that a rotation cannot reorder); a rotation can only move points that
   lie within rounding error of a voxel face.
@@ -55,6 +56,7 @@ BENCHMARK_POINTS = 4096
 SAMPLERS = ("hash", "farthest", "random", "fps")
 LEGACY_SAMPLERS = ("random", "fps")  # the axis-dependent pipeline that indexes before issue 11 used
 GRAVITY_MODES = ("known", "unknown")
+UNKNOWN_UP_MODES = ("ground", "principal")
 
 _RANSAC_SAMPLE = 8192  # points the plane hypotheses are drawn from and scored on
 _RANGE_QUANTUM = 0.02  # metres: shells of range the RANSAC sample hashes (coarse: float32 rounding rarely crosses)
@@ -72,8 +74,8 @@ class PrepareConfig:
     """Parameters of :func:`prepare`; the defaults suit a Velodyne HDL-64E in a street.
 
     The first eight fields are those of the manifests written before issue 11 (whose
-    ``sampler`` is "random" or "fps", the legacy pipeline); the later ones have defaults, so
-    ``PrepareConfig(**manifest["preprocess"])`` loads old and new manifests alike.
+    ``sampler`` is "random" or "fps", the legacy pipeline); the later ones have defaults, and
+    :meth:`from_dict` loads old and new manifests alike.
     """
 
     n_points: int = BENCHMARK_POINTS
@@ -90,12 +92,18 @@ class PrepareConfig:
     gravity: str = "known"  # "known": z is up, invariant to yaw; "unknown": no up, invariant to SO(3)
     ground_max_distance: float = 3.0  # gravity unknown: the plane must pass this close to the sensor
     ground_min_share: float = 0.2  # gravity unknown: ... and hold this share of the cropped points
+    # gravity unknown: the voxel grid's up axis. "ground": the normal of the ground plane where one
+    # was removed (as stable as z is with gravity known), else the principal axes; "principal":
+    # always the three principal axes (manifests written before this field: read as that)
+    unknown_up: str = "ground"
 
     def __post_init__(self):
         if self.sampler not in SAMPLERS:
             raise ConfigError(f"sampler must be one of {', '.join(SAMPLERS)}; found {self.sampler!r}")
         if self.gravity not in GRAVITY_MODES:
             raise ConfigError(f"gravity must be one of {', '.join(GRAVITY_MODES)}; found {self.gravity!r}")
+        if self.unknown_up not in UNKNOWN_UP_MODES:
+            raise ConfigError(f"unknown_up must be one of {', '.join(UNKNOWN_UP_MODES)}; found {self.unknown_up!r}")
         if self.sampler in LEGACY_SAMPLERS and (self.gravity != "known" or self.min_range > 0):
             raise ConfigError(f"the legacy sampler {self.sampler!r} crops horizontally and fits the ground on z: "
                               f"it takes gravity='known' and min_range=0 only; use sampler='hash'")
@@ -112,12 +120,18 @@ class PrepareConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> PrepareConfig:
-        """A config from a manifest's ``preprocess`` dict, old (eight keys) or new; unknown keys refused."""
+        """A config from a manifest's ``preprocess`` dict, old (eight keys) or new; unknown keys refused.
+
+        A gravity-unknown manifest from before ``unknown_up`` prepared its clouds on the
+        principal axes, so its queries are prepared that way too.
+        """
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ConfigError(f"unknown preprocessing keys {unknown} (expected some of {sorted(known)}); "
                               f"the index was written by a newer rpr")
+        if data.get("gravity") == "unknown" and "unknown_up" not in data:
+            data = {**data, "unknown_up": "principal"}
         return cls(**data)
 
     @property
@@ -497,17 +511,33 @@ def remove_ground(points: np.ndarray, config: PrepareConfig) -> np.ndarray:
 # the cloud's own frame, voxels, choice
 
 
-def cloud_frame(points: np.ndarray, gravity: str = "known", weights: np.ndarray | None = None) -> np.ndarray:
+def cloud_frame(points: np.ndarray, gravity: str = "known", weights: np.ndarray | None = None,
+                up: np.ndarray | None = None) -> np.ndarray:
     """A rotation (3, 3; columns = axes) that turns with the cloud about the origin.
 
-    Gravity known: the principal horizontal direction, its perpendicular, and z. Gravity
-    unknown: the three principal axes. Each principal axis is signed so the cloud's skew along
-    it is positive; the last axis completes a right-handed frame. ``weights`` (per point) weigh
-    the moments; :func:`prepare` fades them out at the crop and ground cuts.
+    Gravity known: the principal horizontal direction, its perpendicular, and z. ``up`` given
+    (gravity unknown, a ground plane removed: its normal): the same about ``up``. Otherwise the
+    three principal axes. Each principal axis is signed so the cloud's skew along it is
+    positive; the last axis completes a right-handed frame. ``weights`` (per point) weigh the
+    moments; :func:`prepare` fades them out at the crop and ground cuts.
+
+    Why ``up`` where there is one: the principal axes of a street scan swap and flip between
+    scans a few metres apart (two near-equal spreads), so their grids differ and so do the
+    prepared clouds. On a held-out town, the descriptor's revisit R@1 at 5 m under SO(3) was
+    57.0 with them and 62.1 about the ground's normal (61.7 unrotated; ``eval/revisit-up-small11``).
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     weights = np.ones(len(points)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
     mean, cov = _moments(points, weights)
+    if up is not None:  # as with gravity known, about this axis
+        u = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        flat = np.eye(3) - np.outer(u, u)
+        e1 = np.linalg.eigh(flat @ cov @ flat)[1][:, 2]  # largest: a direction in the plane
+        e1 = e1 - u * (u @ e1)
+        e1 /= np.linalg.norm(e1)
+        skew = _skews(points, weights, mean, np.ascontiguousarray(e1[:, None]))
+        e1 = e1 if skew[0] >= 0 else -e1
+        return np.column_stack([e1, np.cross(u, e1), u])
     if gravity == "known":
         v = np.linalg.eigh(cov[:2, :2])[1]
         e1 = np.array([v[0, 1], v[1, 1], 0.0])
@@ -619,7 +649,8 @@ def prepare(points: np.ndarray, config: PrepareConfig | None = None) -> np.ndarr
         kept, cut = _lower_cut(shell, kept, cut, len(points), config)
     weights = _frame_weights(kept, np.zeros(4) if cut is None else cut, cut is not None,
                              float(config.min_range), float(config.crop_radius), _FADE)
-    frame = cloud_frame(kept, config.gravity, weights)
+    up = cut[:3] if cut is not None and config.gravity == "unknown" and config.unknown_up == "ground" else None
+    frame = cloud_frame(kept, config.gravity, weights, up=up)
     size = config.voxel_size
     for _ in range(_VOXEL_HALVINGS + 1):  # too sparse for the voxels: finer ones, towards raw points
         voxels, ranks = frame_voxels(kept, size, frame, config.seed)

@@ -108,7 +108,7 @@ def test_synthetic_negative_control_axis_frame(encoder, monkeypatch):
 
     scans = [lidar_scan(seed) for seed in range(6)]
     places = [str(seed) for seed in range(6)]
-    monkeypatch.setattr(pp, "cloud_frame", lambda points, gravity="known", weights=None: np.eye(3))
+    monkeypatch.setattr(pp, "cloud_frame", lambda points, gravity="known", weights=None, up=None: np.eye(3))
     assert ratio(encoder, scans, places, PrepareConfig(), "yaw") > 5 * BOUND
 
 
@@ -118,14 +118,14 @@ def test_prepared_cloud_turns_with_the_scan():
     from scipy.spatial import cKDTree
 
     scan = lidar_scan(7)
-    for gravity, kind in (("known", "yaw"), ("unknown", "so3")):
-        config = PrepareConfig(gravity=gravity)
+    for gravity, kind, up in (("known", "yaw", "ground"), ("unknown", "so3", "ground"), ("unknown", "so3", "principal")):
+        config = PrepareConfig(gravity=gravity, unknown_up=up)
         rng = np.random.default_rng(3)
         rotation = random_yaw(rng) if kind == "yaw" else random_so3(rng)
         a = prepare(scan, config)
         b = prepare((scan @ rotation.T)[rng.permutation(len(scan))], config)
         dist, _ = cKDTree(b).query(a @ rotation.T)
-        assert dist.max() < 1e-9, gravity
+        assert dist.max() < 1e-9, (gravity, up)
 
 
 def test_gravity_unknown_survives_a_tilt_that_empties_the_z_crop():
@@ -146,3 +146,44 @@ def test_frame_is_covariant():
     g = cloud_frame(scan, "known")
     np.testing.assert_allclose(yaw @ g, cloud_frame(scan @ yaw.T, "known"), atol=1e-9)
     np.testing.assert_array_equal(g[:, 2], [0.0, 0.0, 1.0])
+
+
+def test_frame_about_a_given_up_axis_is_covariant_and_is_the_known_frame_for_z():
+    scan = lidar_scan(4)
+    up = np.array([0.05, -0.02, 1.0])
+    f = cloud_frame(scan, "unknown", up=up)
+    np.testing.assert_allclose(f[:, 2], up / np.linalg.norm(up), atol=1e-12)
+    np.testing.assert_allclose(f.T @ f, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(f), 1.0)
+    rotation = random_so3(np.random.default_rng(5))
+    np.testing.assert_allclose(rotation @ f, cloud_frame(scan @ rotation.T, "unknown", up=rotation @ up), atol=1e-9)
+    np.testing.assert_allclose(cloud_frame(scan, "unknown", up=[0.0, 0.0, 1.0]), cloud_frame(scan, "known"),
+                               atol=1e-12)
+
+
+def test_gravity_unknown_lays_its_grid_on_the_removed_grounds_normal(monkeypatch):
+    """With a ground plane removed, the grid's up axis is that plane's normal (as stable from
+    scan to scan as z is with gravity known; the principal axes of a street swap and flip);
+    without one, or with ``unknown_up="principal"`` (what a manifest from before the option
+    means), the principal axes."""
+    import model.preprocess as pp
+    from model.preprocess import fit_ground_plane
+
+    seen = []
+    real = pp.cloud_frame
+    monkeypatch.setattr(pp, "cloud_frame", lambda *a, **kw: seen.append(kw.get("up")) or real(*a, **kw))
+    rotation = random_so3(np.random.default_rng(8))
+    scan = lidar_scan(3) @ rotation.T
+    config = PrepareConfig(gravity="unknown")
+    normal, _ = fit_ground_plane(pp._crop_shell(scan, 0.0, config.crop_radius), config)
+    prepare(scan, config)
+    np.testing.assert_allclose(seen[-1], normal, atol=1e-9)
+    assert np.dot(seen[-1], rotation @ [0.0, 0.0, 1.0]) > 0.99  # the ground's normal is the scan's up
+    prepare(scan, PrepareConfig(gravity="unknown", unknown_up="principal"))
+    prepare(scan - rotation @ [0.0, 0.0, 30.0], config)  # 30 m above the ground: no plane removed
+    prepare(scan, PrepareConfig())  # gravity known: z, as always
+    assert seen[-3:] == [None, None, None]
+    old = {**PrepareConfig(gravity="unknown").to_dict()}
+    del old["unknown_up"]
+    assert PrepareConfig.from_dict(old).unknown_up == "principal"
+    assert PrepareConfig.from_dict(PrepareConfig(gravity="unknown").to_dict()).unknown_up == "ground"

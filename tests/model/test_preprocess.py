@@ -106,6 +106,8 @@ def test_config_errors_are_clear():
         PrepareConfig.from_dict({**OLD_MANIFEST_PREPROCESS, "colour": 1})
     with pytest.raises(ConfigError, match="gravity must be one of known, unknown; found 'up'"):
         PrepareConfig(gravity="up")
+    with pytest.raises(ConfigError, match="unknown_up must be one of ground, principal; found 'z'"):
+        PrepareConfig(gravity="unknown", unknown_up="z")
     with pytest.raises(ConfigError, match="sampler must be one of"):
         PrepareConfig(sampler="grid")
     with pytest.raises(ConfigError, match="legacy sampler 'random'.*gravity='known'"):
