@@ -27,6 +27,7 @@ import numpy as np
 from datasets.errors import DatasetError
 from datasets.files import replace_dir, staging_dir
 from index import kinds
+from index.calibration_state import CALIBRATION_KEY
 from index.clouds import CloudReader, CloudWriter, StoredCloud
 from index.errors import IndexError_, IndexMismatchError
 from index.lock import writer_lock
@@ -35,7 +36,6 @@ from index.records import SubmapRecord
 from index.registration_settings import settings_of
 from index.sources import MapItem, read_source
 from index.store import MapIndex, write_index_dir
-from index.calibration_state import CALIBRATION_KEY
 from index.verification_settings import MANIFEST_KEY as VERIFICATION_KEY
 from index.verification_settings import check_verification
 from model.errors import PointCountError

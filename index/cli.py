@@ -377,7 +377,7 @@ def _query(args) -> int:
     import numpy as np
 
     from index.store import MapIndex
-    from index.verification import DEFAULT_VERIFY_MORE_K, check_verify_depth
+    from index.verification import DEFAULT_VERIFY_MORE_K, more_depth
     from model.io import format_from_suffix, read_scan
     from model.preprocess import prepare
 
@@ -385,10 +385,7 @@ def _query(args) -> int:
     with MapIndex.open(args.index_dir, expected_spec=encoder.spec,
                        expected_weights_digest=encoder.weights_digest) as idx:
         verify_k = idx.verify_k if args.verify_k is None else args.verify_k
-        more_k = DEFAULT_VERIFY_MORE_K if args.verify_more_k is None else args.verify_more_k
-        if args.verify_more_k is None and more_k <= verify_k:
-            more_k = 0  # the default deeper pass reaches no further than this map's depth
-        check_verify_depth(verify_k, more_k)
+        more_k = more_depth(verify_k, args.verify_more_k, DEFAULT_VERIFY_MORE_K)
         points = read_scan(args.scan, args.format or format_from_suffix(args.scan))
         cloud = prepare(points, idx.prepare_config)
         descriptor = np.asarray(encoder.encode(cloud[None]), dtype=np.float32)

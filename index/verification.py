@@ -125,6 +125,17 @@ def check_verify_depth(verify_k: int, more_k: int) -> None:
         raise IndexError_(f"verify_more_k must be 0 (off) or above verify_k ({verify_k}), got {more_k}")
 
 
+def more_depth(verify_k: int, requested: int | None, default: int) -> int:
+    """The deeper pass's depth: ``requested``, or ``default`` where None; a default that reaches
+    no further than this query's ``verify_k`` turns the pass off (0). A requested depth is
+    checked (:func:`check_verify_depth`: IndexError_ where it cannot be meant)."""
+    more = default if requested is None else requested
+    if requested is None and more <= verify_k:
+        return 0
+    check_verify_depth(verify_k, more)
+    return more
+
+
 @dataclass(frozen=True)
 class PreparedQuery:
     """A query's registration cloud, computed once (:func:`prepare_query`), and the ms it took.

@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, Query, Request
 
+from index.errors import IndexError_
+from index.verification import more_depth
 from index.verification_settings import map_verify_k
 from model.errors import RprError
 from model.spec import DESCRIPTOR_SPEC
@@ -62,12 +64,10 @@ _VERIFY_MORE_K = Query(None, ge=0, le=50, description="where the top verify_k le
 
 def _more_k(settings: Any, verify_k: int, verify_more_k: int | None) -> int:
     """The request's verify_more_k (the server's where not given), checked against verify_k."""
-    more = settings.verify_more_k if verify_more_k is None else verify_more_k
-    if more != 0 and more <= verify_k:
-        if verify_more_k is None:  # the server's default does not reach past this request's verify_k
-            return 0
-        raise BadRequestError(f"verify_more_k must be 0 (off) or above verify_k ({verify_k}), got {more}")
-    return more
+    try:
+        return more_depth(verify_k, verify_more_k, settings.verify_more_k)
+    except IndexError_ as e:
+        raise BadRequestError(str(e)) from None
 
 
 def search(index: Any, descriptors: np.ndarray, k: int) -> tuple[list[list[Match]], float]:

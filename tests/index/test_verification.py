@@ -347,3 +347,19 @@ def test_an_uncalibrated_map_refines_its_first_by_support_a_calibrated_one_its_m
         orders.clear()
         fitted = verify(mi, points, [4, 6, 2], calibration={**DEFAULT_CALIBRATION, "calibrated": True})
         assert set(orders) == {"inliers"} and fitted.best.id in (4, 6)
+
+
+@pytest.mark.parametrize(("verify_k", "requested", "default", "want"), [
+    (10, None, 25, 25), (25, None, 25, 0), (30, None, 25, 0),  # a default no deeper than verify_k: off
+    (10, 0, 25, 0), (10, 40, 25, 40), (4, None, 0, 0)])
+def test_the_deeper_pass_depth_is_the_request_or_a_default_that_reaches_further(verify_k, requested, default, want):
+    from index.verification import more_depth
+
+    assert more_depth(verify_k, requested, default) == want
+
+
+def test_a_requested_deeper_pass_that_is_not_deeper_is_refused():
+    from index.verification import more_depth
+
+    with pytest.raises(IndexError_, match=r"verify_more_k must be 0 \(off\) or above verify_k \(10\), got 10"):
+        more_depth(10, 10, 25)
