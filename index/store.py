@@ -18,9 +18,9 @@ import numpy as np
 
 from index import kinds
 from index.browse import MapBrowser
+from index.calibration_state import calibration_state
 from index.clouds import CloudReader, StoredCloud
 from index.errors import IndexCorruptError, IndexMismatchError
-from index.calibration_state import calibration_state
 from index.manifest import (
     check_compatible,
     make_manifest,
