@@ -521,10 +521,12 @@ def cloud_frame(points: np.ndarray, gravity: str = "known", weights: np.ndarray 
     positive; the last axis completes a right-handed frame. ``weights`` (per point) weigh the
     moments; :func:`prepare` fades them out at the crop and ground cuts.
 
-    Why ``up`` where there is one: the principal axes of a street scan swap and flip between
-    scans a few metres apart (two near-equal spreads), so their grids differ and so do the
-    prepared clouds. On a held-out town, the descriptor's revisit R@1 at 5 m under SO(3) was
-    57.0 with them and 62.1 about the ground's normal (61.7 unrotated; ``eval/revisit-up-small11``).
+    Why ``up`` where there is one: two scans of one place a few metres apart should get nearly
+    the same frame. On a held-out town (pairs within 5 m, ``bench/frame_stability.py``) the
+    three principal axes disagree by more than 45 deg in 38% of pairs, the frame about the
+    ground's normal in 20%, as often as gravity known's (19%). The descriptor's revisit R@1 at
+    5 m under SO(3) there: 57.0 on the principal axes, 62.1 about the ground's normal (61.7
+    unrotated; ``eval/revisit-up-small11``).
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     weights = np.ones(len(points)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
