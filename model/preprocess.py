@@ -522,11 +522,11 @@ def cloud_frame(points: np.ndarray, gravity: str = "known", weights: np.ndarray 
     moments; :func:`prepare` fades them out at the crop and ground cuts.
 
     Why ``up`` where there is one: two scans of one place a few metres apart should get nearly
-    the same frame. On a held-out town (pairs within 5 m, ``bench/frame_stability.py``) the
-    three principal axes disagree by more than 45 deg in 38% of pairs, the frame about the
-    ground's normal in 20%, as often as gravity known's (19%). The descriptor's revisit R@1 at
-    5 m under SO(3) there: 57.0 on the principal axes, 62.1 about the ground's normal (61.7
-    unrotated; ``eval/revisit-up-small11``).
+    the same frame. On held-out towns of seeds 11 and 12 (pairs within 5 m,
+    ``bench/frame_stability.py``) the three principal axes disagree by more than 45 deg in 38% /
+    47% of pairs, the frame about the ground's normal in 20% / 30%, as often as gravity known's
+    (19% / 30%). The descriptor's revisit R@1 at 5 m under SO(3): seed 11 57.0 -> 62.1
+    (unrotated 61.7), seed 12 56.5 -> 56.5 (``eval/revisit-up-small11``, ``-small12``).
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     weights = np.ones(len(points)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
