@@ -142,6 +142,11 @@ class IndexInfo(BaseModel):
     built_at: str | None = None
     bbox: dict | list | None = None
     runs: dict[str, int] = Field(default_factory=dict, description="submaps per run")
+    calibrated: bool = Field(False, description="the map's confidences come from a fit on its own "
+                             "revisits (`rpr-index calibrate`); false: the uncalibrated default")
+    calibration_current: bool | None = Field(None, description="the fit was made on the map as it "
+                                             "is now (false: before an add or remove; null: not "
+                                             "calibrated, or fit before this was recorded)")
 
 
 class Health(BaseModel):

@@ -35,9 +35,12 @@ def describe_index(index: Any) -> IndexInfo:
     """What a client needs to know of the loaded index, and no more (no paths, no build internals)."""
     info = dict(index.info())
     runs = info.get("runs") or {}
+    calibration = info.get("calibration") or {}  # a stand-in index may not say
     return IndexInfo(index_id=index.index_id, count=int(info.get("count") or 0),
                      kind=str(info.get("kind")), spec=info.get("spec") or {},
                      weights_digest=str(info.get("weights_digest")),
                      built_at=None if info.get("built_at") is None else str(info["built_at"]),
                      bbox=info.get("bbox"),
-                     runs={str(k): int(v) for k, v in runs.items()} if isinstance(runs, dict) else {})
+                     runs={str(k): int(v) for k, v in runs.items()} if isinstance(runs, dict) else {},
+                     calibrated=bool(calibration.get("calibrated", False)),
+                     calibration_current=calibration.get("current"))

@@ -105,3 +105,27 @@ def test_a_manifest_with_a_broken_model_is_refused_with_a_clear_error(kitti_inde
     points = read_scan(kitti_index[1][5].path, "kitti")[:, :3]
     with MapIndex.open(kitti_index[0], expected_spec=None) as mi, pytest.raises(ValueError, match="colour"):
         verify(mi, points, [0, 2, 4], calibration=bad)
+
+
+def test_the_index_route_says_whether_the_map_is_calibrated_and_on_which_version(index_dirs, tmp_path, encoder,
+                                                                                 make_settings):
+    from fastapi.testclient import TestClient
+
+    from index.build import remove_from_index
+    from index.calibration_state import stamped
+    from service.app import create_app
+
+    def served(idx):
+        with TestClient(create_app(make_settings(index_dir=idx), encoder=encoder)) as client:
+            body = client.get("/index").json()
+        return body["calibrated"], body["calibration_current"]
+
+    idx = tmp_path / "idx"
+    shutil.copytree(index_dirs[0], idx)
+    assert served(idx) == (False, None)
+    manifest = json.loads((idx / "manifest.json").read_text())
+    manifest["calibration"] = stamped(OLD, manifest)  # as `rpr-index calibrate` writes it
+    (idx / "manifest.json").write_text(json.dumps(manifest))
+    assert served(idx) == (True, True)
+    remove_from_index(idx, [0])
+    assert served(idx) == (True, False)

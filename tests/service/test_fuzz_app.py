@@ -216,7 +216,8 @@ def test_answers_name_sources_relative_to_the_map_and_weights_by_digest(fuzzed, 
     sub = fuzzed.c.get("/submaps/1").json()
     assert sub["source"] == "map_run/pointcloud_20m/1000001.bin"
     info = fuzzed.c.get("/index").json()
-    assert set(info) == {"index_id", "count", "kind", "spec", "weights_digest", "built_at", "bbox", "runs"}
+    assert set(info) == {"index_id", "count", "kind", "spec", "weights_digest", "built_at", "bbox", "runs",
+                         "calibrated", "calibration_current"}
     assert info["runs"] == {"map_run": 8}
     ready = fuzzed.c.get("/ready").json()
     assert ready["weights_source"].startswith(("seeded-init", "sha256:"))
