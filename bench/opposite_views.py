@@ -13,7 +13,10 @@ the query's). For those, it reports
 - their rank in the RPR-Net descriptor's order among the pool (the service verifies the top 10,
   a Livox map the top 25);
 - whether registering the query onto the best ``--top`` of them (the service's settings for the
-  profile) gives its pose within 1 m and 5 deg of the truth: what a perfect retrieval would win.
+  profile) gives its pose within 1 m and 5 deg of the truth: what a perfect retrieval would win;
+- with ``--accumulate M``, whether registering it onto the nearest true match accumulated with
+  every scan of that match's run within M m of it (in the match's frame, from the unthinned
+  run) does: what a map of accumulated entries would offer the same registration.
 
     rpr-data synth --size small --seed 12 --sensor hdl64e,vlp16,os1-128,livox --scan-spacing 2 \\
         --out /tmp/revisit/small12
@@ -45,6 +48,17 @@ def world_voxels(scan, voxel: float, max_range: float) -> set[tuple[int, int, in
     return set(map(tuple, np.floor(world / voxel).astype(np.int64)))
 
 
+def accumulated(match, scans, metres: float) -> np.ndarray:
+    """The points of every scan of ``match``'s run within ``metres`` of it, in its sensor frame."""
+    to_match = np.linalg.inv(match.pose)
+    parts = []
+    for s in scans:
+        if s.run == match.run and np.linalg.norm(s.position - match.position) <= metres:
+            t = to_match @ s.pose
+            parts.append(s.read()[:, :3] @ t[:3, :3].T + t[:3, 3])
+    return np.concatenate(parts)
+
+
 def descriptor_ranks(scans, data, queries) -> list[dict[int, int]]:
     """For each query, ``{scan index: rank}`` of its pool's best SEARCH_DEPTH by the shipped
     RPR-Net descriptor (unrotated, each profile's own preprocessing)."""
@@ -56,9 +70,9 @@ def descriptor_ranks(scans, data, queries) -> list[dict[int, int]]:
     emb = method.embed_all([c for c in clouds if c is not None])
     desc = np.zeros((len(clouds), emb.shape[1]), emb.dtype)
     desc[valid] = emb
-    found, _ = revisit.search_candidates(method, desc, valid, [data.candidates[i] for i in queries],
-                                         k=SEARCH_DEPTH)
-    return [{int(c): r for r, c in enumerate(f)} for f in found]
+    # every scan's search (the function takes scan i's descriptor for list entry i), the queries' kept
+    found, _ = revisit.search_candidates(method, desc, valid, data.candidates, k=SEARCH_DEPTH)
+    return [{int(c): r for r, c in enumerate(found[i])} for i in queries]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,13 +84,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--voxel", type=float, default=1.0, help="overlap voxel, m (default 1)")
     p.add_argument("--range", type=float, default=60.0, help="returns counted within this range, m")
     p.add_argument("--top", type=int, default=3, help="overlapping scans registered per query")
+    p.add_argument("--accumulate", type=float, default=0.0,
+                   help="also register onto the nearest true match accumulated over this many metres of its run")
     args = p.parse_args(argv)
 
     from registration import limit_blas_threads, prepare, verify_candidates
 
-    scans = revisit.thin(revisit.load_scans(args.data), args.max_scans)
+    everything = revisit.load_scans(args.data)
     if args.profile:
-        scans = [s for s in scans if s.profile in args.profile]
+        everything = [s for s in everything if s.profile in args.profile]
+    scans = revisit.thin(everything, args.max_scans)
     data = revisit.revisit_data(Path(args.data).name, scans, radii=[args.radius])
     truth = data.truths[args.radius]
     queries = [int(i) for i in np.flatnonzero(truth.opposite)]
@@ -109,7 +126,14 @@ def main(argv: list[str] | None = None) -> int:
         results = verify_candidates(reg_cloud(i, cfg), [reg_cloud(int(c), cfg) for c in best], cfg)
         errors = [revisit_rerank._pose_error(scans[int(c)].pose @ r.transform, scans[i].pose)
                   for c, r in zip(best, results, strict=True)]
-        per_profile.setdefault(scans[i].profile, []).append({
+        row = {}
+        if args.accumulate > 0:
+            match = min(truth.true[i], key=lambda c: float(np.linalg.norm(scans[c].position - scans[i].position)))
+            result = verify_candidates(reg_cloud(i, cfg), [prepare(accumulated(scans[match], everything,
+                                                                                args.accumulate), cfg)], cfg)[0]
+            m, d = revisit_rerank._pose_error(scans[match].pose @ result.transform, scans[i].pose)
+            row["accumulated"] = m <= revisit_rerank.LOCALISED_M and d <= revisit_rerank.LOCALISED_DEG
+        per_profile.setdefault(scans[i].profile, []).append({**row,
             "overlap": float(overlap.max()), "true_overlap": true_overlap,
             "distance": float(np.linalg.norm(scans[int(best[0])].position - scans[i].position)),
             "rank": min(rank.get(int(c), SEARCH_DEPTH) for c in best),
@@ -122,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"best {args.top} overlapping scans of each query's pool; voxels {args.voxel:g} m, returns "
           f"within {args.range:g} m\n")
     print("| profile | queries | overlap with a true match (median) | best overlap (median) | its distance, m "
-          "(median) | best descriptor rank (median) | in descriptor top 25 | registration localises |")
-    print("|---|---|---|---|---|---|---|---|")
+          "(median) | best descriptor rank (median) | in descriptor top 25 | registration localises |"
+          + (f" onto the true match accumulated over {args.accumulate:g} m |" if args.accumulate > 0 else ""))
+    print("|---|---|---|---|---|---|---|---|" + ("---|" if args.accumulate > 0 else ""))
     for profile, rows in sorted(per_profile.items()):
         def med(key: str, rows=rows) -> float:
             return float(np.median([r[key] for r in rows]))
@@ -132,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {profile} | {len(rows)} | {med('true_overlap'):.2f} | {med('overlap'):.2f} | {med('distance'):.1f} "
               f"| {'> 100' if rank >= SEARCH_DEPTH else f'{rank:.0f}'} "
               f"| {100 * np.mean([r['rank'] < 25 for r in rows]):.1f}% "
-              f"| {100 * np.mean([r['localised'] for r in rows]):.1f}% |")
+              f"| {100 * np.mean([r['localised'] for r in rows]):.1f}% |"
+              + (f" {100 * np.mean([r['accumulated'] for r in rows]):.1f}% |" if args.accumulate > 0 else ""))
     return 0
 
 
