@@ -509,8 +509,14 @@ def search_candidates(method, descriptors: np.ndarray, valid: np.ndarray, candid
         method: a :class:`training.evaluate.Method` (its ``retrieve`` and ``distance``).
         descriptors: (n, ...) descriptors of every scan (rows of invalid scans are ignored).
         valid: (n,) bool, scans that were prepared (others are neither queries nor candidates).
+        candidates: one entry per scan, scan ``i``'s candidate indices at entry ``i``
+            (:func:`candidate_sets`): entry ``i`` is searched with descriptor ``i``.
     """
     from training.evaluate import euclidean_distance
+
+    if len(candidates) != len(descriptors):
+        raise ValueError(f"one candidate set per scan: {len(candidates)} sets for {len(descriptors)} "
+                         "descriptors (entry i is searched with scan i's descriptor)")
 
     dist_fn = method.distance or euclidean_distance
     found: list[np.ndarray] = []

@@ -389,3 +389,16 @@ def test_each_sensor_profile_is_prepared_as_the_service_prepares_it():
     assert prepare_config_for(none, "vlp16:handheld").gravity == "unknown"  # the mount's own
     assert prepare_config_for(none, "kitti") == prepare_config_for(none) == PrepareConfig()
     assert prepare_config_for(so3, "toy64") == PrepareConfig(gravity="unknown")
+
+
+def test_search_takes_one_candidate_set_per_scan_and_refuses_a_subset():
+    from training.revisit import search_candidates
+
+    desc = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 5.0]], np.float32)
+    valid = np.ones(3, bool)
+    method = Method("toy", embed=lambda c: c)
+    found, top1 = search_candidates(method, desc, valid, [np.array([1, 2]), np.array([0, 2]), np.array([0, 1])])
+    assert [f.tolist() for f in found] == [[1, 2], [0, 2], [0, 1]]  # each by its own descriptor
+    assert top1.tolist() == pytest.approx([1.0, 1.0, 5.0])
+    with pytest.raises(ValueError, match="one candidate set per scan"):  # the queries' sets alone
+        search_candidates(method, desc, valid, [np.array([0, 1])])
