@@ -260,8 +260,11 @@ def _register(map_index, query: RegCloud, ranked_ids: list[tuple[int, int]], cfg
         if stored is not None:
             entries.append((rank, cid, stored))
     clouds = [RegCloud.from_compact(s.arrays) for _, _, s in entries]
-    results = verify_candidates(query, clouds, cfg, workers=workers)
     records = map_index.metadata([cid for _, cid, _ in entries])
+    # the entries' poses let the fine step go to the first by agreeing support (uncalibrated)
+    poses = [record_pose(rec) if rec is not None and stored.metric else None
+             for (_, _, stored), rec in zip(entries, records, strict=True)]
+    results = verify_candidates(query, clouds, cfg, workers=workers, poses=poses)
     verified = [_verified(rank, cid, stored, r, rec)
                 for (rank, cid, stored), r, rec in zip(entries, results, records, strict=True)]
     return verified, {r.id: r for r in records if r is not None}
@@ -327,10 +330,12 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     searched = [v for v in candidates if v.rank_before >= 0]
     out = _scored(searched, records_by_id, calibration)
     if is_uncalibrated(calibration):
-        # a map never calibrated: by support (inliers x fitness); the status is still judged on
-        # the inlier logistic of the candidate that comes first
+        # a map never calibrated: by support (inliers x fitness) summed over the candidates whose
+        # poses of the query agree; the status is still judged on the inlier logistic of the
+        # candidate that comes first
         out.sort(key=lambda v: v.rank_before)  # the search's order breaks ties
-        out = [out[i] for i in support_order([v.inliers for v in out], [v.fitness for v in out])]
+        out = [out[i] for i in support_order([v.inliers for v in out], [v.fitness for v in out],
+                                             [v.pose for v in out])]
     else:
         # by confidence (a calibrated model weighs inliers with the other evidence), then inliers
         out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))

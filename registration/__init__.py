@@ -10,6 +10,7 @@ from registration.features import RegCloud, prepare_for_registration
 from registration.verify import (
     RegistrationConfig,
     RegistrationResult,
+    agreeing_support,
     limit_blas_threads,
     prepare,
     register,
@@ -23,6 +24,7 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationInputError",
     "RegistrationResult",
+    "agreeing_support",
     "limit_blas_threads",
     "prepare",
     "prepare_for_registration",

@@ -155,10 +155,55 @@ def support(inliers: float, fitness: float) -> float:
     return float(inliers) * float(fitness)
 
 
-def support_order(inliers: Sequence[float], fitness: Sequence[float]) -> list[int]:
+AGREE_M = 2.0  # two registrations place the query alike within this distance ...
+AGREE_DEG = 10.0  # ... and this angle: loose enough for unrefined global estimates, tight beside flips (90+ deg) and other places (5+ m)
+
+
+def agreeing_support(inliers: Sequence[float], fitness: Sequence[float], poses: Sequence[np.ndarray | None],
+                     agree_m: float = AGREE_M, agree_deg: float = AGREE_DEG) -> np.ndarray:
+    """Each registration's :func:`support` plus that of every other whose pose of the query
+    (4x4, map frame; None: no pose) agrees with its own within ``agree_m`` and ``agree_deg``.
+
+    Neighbouring map entries of the right place each register the query to the same pose; a
+    wrong match (a flip on a symmetric street, a look-alike corner) stands alone or with a
+    different pose. Measured in the CHANGELOG (issue 11, "agreeing support")."""
+    own = np.array([support(i, f) for i, f in zip(inliers, fitness, strict=True)], np.float64)
+    return _agreement(poses, agree_m, agree_deg).astype(np.float64) @ own
+
+
+def _agreement(poses: Sequence[np.ndarray | None], agree_m: float, agree_deg: float) -> np.ndarray:
+    """(n, n) bool: poses i and j within ``agree_m`` and ``agree_deg`` (each agrees with itself)."""
+    ok = np.array([p is not None for p in poses], bool)
+    t = np.array([p[:3, 3] if p is not None else np.zeros(3) for p in poses], np.float64).reshape(-1, 3)
+    r = np.array([p[:3, :3] if p is not None else np.eye(3) for p in poses], np.float64).reshape(-1, 3, 3)
+    near = np.linalg.norm(t[:, None] - t[None], axis=2) <= agree_m
+    cos = (np.einsum("aij,bij->ab", r, r) - 1.0) / 2.0  # trace(Ra^T Rb) = 1 + 2 cos(angle)
+    agree = near & (cos >= np.cos(np.radians(agree_deg))) & np.outer(ok, ok)
+    np.fill_diagonal(agree, True)
+    return agree
+
+
+def support_order(inliers: Sequence[float], fitness: Sequence[float],
+                  poses: Sequence[np.ndarray | None] | None = None) -> list[int]:
     """Positions of registrations by :func:`support`, then inliers, then position (the
-    candidates' rank before): the order of an uncalibrated map's verified answer."""
-    return sorted(range(len(inliers)), key=lambda i: (-support(inliers[i], fitness[i]), -inliers[i], i))
+    candidates' rank before): the order of an uncalibrated map's verified answer.
+
+    With ``poses`` (each registration's pose of the query in the map frame, None where it has
+    none), by :func:`agreeing_support` instead, except that the first is the best supported of
+    the registrations that agree with the best agreed: the poses agreeing say which place, the
+    best registration among them gives the pose (and is the one the fine step refines).
+    """
+    own = [support(i, f) for i, f in zip(inliers, fitness, strict=True)]
+    if poses is None:
+        return sorted(range(len(own)), key=lambda i: (-own[i], -inliers[i], i))
+    agree = _agreement(poses, AGREE_M, AGREE_DEG)
+    group = agree.astype(np.float64) @ np.asarray(own, np.float64)
+    order = sorted(range(len(own)), key=lambda i: (-group[i], -own[i], -inliers[i], i))
+    if order:
+        lead = min(np.flatnonzero(agree[order[0]]), key=lambda i: (-own[i], -inliers[i], i))
+        order.remove(lead)
+        order.insert(0, int(lead))
+    return order
 
 
 @dataclass(frozen=True)
@@ -341,6 +386,7 @@ def verify_candidates(
     candidates: list[RegCloud],
     config: RegistrationConfig | None = None,
     workers: int = 1,
+    poses: Sequence[np.ndarray | None] | None = None,
 ) -> list[RegistrationResult]:
     """Register a query against each of a place-recognition answer's candidates.
 
@@ -367,6 +413,9 @@ def verify_candidates(
             GIL) instead of after the global steps; the results are bit for bit those of one
             worker (tested). Limit numpy's BLAS to one thread per worker
             (:func:`limit_blas_threads`).
+        poses: each candidate's pose in the map frame (4x4; None: unknown). With
+            ``config.fine_order="support"`` the fine step then goes to the first by
+            :func:`agreeing_support` of the global estimates, the order the answer will take.
 
     Returns:
         One :class:`RegistrationResult` per candidate, in the candidates' order; the query's
@@ -405,7 +454,9 @@ def verify_candidates(
         if cfg.fine_order == "support" and cfg.fine_candidates is not None:
             # score every global estimate first: the fine step goes to the best supported
             coarse = run(lambda i: _finish(candidates[i], q, stages[i], cfg, 0.0, refine=False), list(range(done)))
-            order = support_order([r.inliers for r in coarse], [r.fitness for r in coarse])
+            seen = None if poses is None else [  # the query's pose in the map by each global estimate
+                None if poses[i] is None else poses[i] @ np.linalg.inv(coarse[i].transform) for i in range(done)]
+            order = support_order([r.inliers for r in coarse], [r.fitness for r in coarse], seen)
         else:
             order = sorted(range(done), key=lambda i: -stages[i][0].inliers)
         fine = set(order if cfg.fine_candidates is None else order[: cfg.fine_candidates])

@@ -66,7 +66,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
                            seed: int = 0, config=None, progress: bool = False,
                            trusted_inliers: int | None = None,
                            pools: Sequence[np.ndarray] | None = None, more_k: int = 0,
-                           per_sensor_k: bool = False) -> Reranked:
+                           per_sensor_k: bool = False, agreeing: bool = True) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -91,6 +91,9 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             profile's number of candidates (:func:`model.sensors.verify_depth`: ``livox`` 25, the
             others 10) instead of ``k``, as a map built with ``rpr-index build --sensor`` verifies
             its queries; ``more_k`` then applies only where it reaches past that number.
+        agreeing: order (and refine the first) by :func:`registration.agreeing_support`, each
+            candidate's support plus that of the others whose pose of the query agrees with its
+            own, as an uncalibrated map does; False: by each candidate's own support.
 
     Returns:
         A :class:`Reranked`.
@@ -156,7 +159,10 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             c = cfg_of(int(cand[group[0]]))
             query = cloud(i, c)
             if query is not None:
-                _register_ranks(query, [(j, cloud(int(cand[j]), c)) for j in group], c, verify_candidates, scores)
+                poses = [scans[int(cand[j])].pose @ np.linalg.inv(rotation(int(cand[j]))) for j in group] \
+                    if agreeing else None  # the candidates' (turned) frames in the map
+                _register_ranks(query, [(j, cloud(int(cand[j]), c)) for j in group], c, verify_candidates, scores,
+                                poses)
 
     out: list[np.ndarray] = []
     near: list[np.ndarray] = []
@@ -170,6 +176,15 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             turn[i] = np.eye(4)
             turn[i][:3, :3] = rotation_of(setting, scans[i].key, seed)
         return turn[i]
+    def order_of(i: int, cand: np.ndarray, m: int, scores: tuple) -> list[int]:
+        """Query ``i``'s first ``m`` candidates in the uncalibrated map's order."""
+        inliers, fitness, transforms = scores
+        if not agreeing:
+            return support_order(inliers[:m], fitness[:m])
+        poses = [scans[int(cand[j])].pose @ np.linalg.inv(rotation(int(cand[j]))) @ transforms[j] @ rotation(i)
+                 if j in transforms else None for j in range(m)]
+        return support_order(inliers[:m], fitness[:m], poses)
+
     bar = _bar(sum(1 for f in found if len(f)), f"re-ranking ({setting.label})", progress)
     for i, cand in enumerate(found):
         cand = np.asarray(cand)
@@ -186,15 +201,15 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         n = min(ki, depth)
         scores = (inliers, fitness, transforms)
         register(i, cand, range(n), scores)
-        best = support_order(inliers[:n], fitness[:n])[0] if n else 0
+        best = order_of(i, cand, n, scores)[0] if n else 0
         if more_k > ki and depth > n and \
                 confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
             # unknown on the first k: the next candidates too, as the service's verify_more_k
             register(i, cand, range(n, depth), scores)
             n = depth
         head, tail = cand[:n], cand[n:]
+        order = order_of(i, cand, n, scores)
         inliers, fitness = inliers[:n], fitness[:n]
-        order = support_order(inliers, fitness)
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -support(inliers[order[0]], fitness[order[0]])
         ranked = head[order]
@@ -243,14 +258,17 @@ def _cloud_key(config) -> tuple:
     return tuple(getattr(config, name) for name in CLOUD_FIELDS)
 
 
-def _register_ranks(query, ranked_clouds: list, cfg, verify_candidates, scores: tuple) -> None:
-    """Register ``query`` onto the ``(rank, cloud)`` pairs (None clouds skipped) and write each
-    rank's inliers, fitness and transform into ``scores`` = (inliers, fitness, transforms)."""
+def _register_ranks(query, ranked_clouds: list, cfg, verify_candidates, scores: tuple,
+                    poses: list | None = None) -> None:
+    """Register ``query`` onto the ``(rank, cloud)`` pairs (None clouds skipped; ``poses``, the
+    candidates' poses in the map, alongside) and write each rank's inliers, fitness and transform
+    into ``scores`` = (inliers, fitness, transforms)."""
     inliers, fitness, transforms = scores
-    usable = [(j, c) for j, c in ranked_clouds if c is not None]
+    usable = [(n, j, c) for n, (j, c) in enumerate(ranked_clouds) if c is not None]
     if usable:
-        results = verify_candidates(query, [c for _, c in usable], cfg)
-        for (j, _), r in zip(usable, results, strict=True):
+        results = verify_candidates(query, [c for _, _, c in usable], cfg,
+                                    poses=None if poses is None else [poses[n] for n, _, _ in usable])
+        for (_, j, _), r in zip(usable, results, strict=True):
             inliers[j], fitness[j], transforms[j] = r.inliers, r.fitness, r.transform
 
 

@@ -363,3 +363,33 @@ def test_a_requested_deeper_pass_that_is_not_deeper_is_refused():
 
     with pytest.raises(IndexError_, match=r"verify_more_k must be 0 \(off\) or above verify_k \(10\), got 10"):
         more_depth(10, 10, 25)
+
+
+def test_an_uncalibrated_map_answers_the_place_its_candidates_agree_on():
+    """The demo's one miss: entry 0 (support 13.5) registers the query alone, turned 180 deg;
+    entries 1-3 (support 12.1, 6.9, 2.2) place it within 1 m and 4 deg of one another. Their
+    place wins, led by its best registration (entry 1); the pose is entry 1's. A calibrated map
+    keeps its confidence order."""
+    from dataclasses import replace
+
+    from index.verification import DEFAULT_CALIBRATION, rescore
+    from model.rotation import yaw_matrix
+
+    def pose(x, y, yaw_deg):
+        p = np.eye(4)
+        p[:3, :3] = yaw_matrix(np.radians(yaw_deg))
+        p[:2, 3] = x, y
+        return p
+
+    cands = [replace(_candidate(0, 24, 0.0), fitness=0.561, pose=pose(208.2, 177.7, -0.5)),
+             replace(_candidate(1, 16, 0.0), fitness=0.758, pose=pose(214.7, 181.2, 179.2)),
+             replace(_candidate(2, 12, 0.0), fitness=0.578, pose=pose(214.9, 181.5, 178.7)),
+             replace(_candidate(3, 8, 0.0), fitness=0.281, pose=pose(215.6, 181.8, -176.7))]
+    records = {0: _record(0, 208.6), 1: _record(1, 215.7), 2: _record(2, 210.6), 3: _record(3, 209.7)}
+    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    assert verdict.best.id == 1
+    np.testing.assert_array_equal(verdict.best.pose, cands[1].pose)
+    # alone (the others turned away from one another), entry 0 leads again
+    apart = [cands[0]] + [replace(c, pose=pose(214.7 + 10 * n, 181.2, 179.2)) for n, c in enumerate(cands[1:])]
+    assert rescore(apart, records, DEFAULT_CALIBRATION).best.id == 0
+    assert rescore(cands, records, {**DEFAULT_CALIBRATION, "calibrated": True}).best.id == 0

@@ -339,3 +339,50 @@ def test_two_workers_give_the_one_worker_answer(kitti_mini):
     for a, b in zip(one, two, strict=True):
         np.testing.assert_array_equal(a.transform, b.transform)
         assert (a.inliers, a.fitness, a.rmse, a.refined) == (b.inliers, b.fitness, b.rmse, b.refined)
+
+
+def test_agreeing_support_sums_the_registrations_that_place_the_query_alike():
+    from registration import agreeing_support, support_order
+    from registration.verify import AGREE_DEG, AGREE_M
+
+    def pose(x, yaw_deg):
+        c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+        p = np.eye(4)
+        p[:2, :2] = [[c, -s], [s, c]]
+        p[0, 3] = x
+        return p
+
+    inliers, fitness = [30, 20, 20, 10], [0.5, 0.5, 0.5, 0.5]  # own support 15, 10, 10, 5
+    near = [pose(50, 180), pose(0, 0), pose(0.9 * AGREE_M, 0.9 * AGREE_DEG), None]
+    np.testing.assert_allclose(agreeing_support(inliers, fitness, near), [15, 20, 20, 5])
+    assert support_order(inliers, fitness, near)[:2] == [1, 2]  # the agreeing place, its best first
+    assert support_order(inliers, fitness) == [0, 1, 2, 3]  # no poses: each on its own
+    # just past either tolerance, or a flip, the two stand alone
+    for other in (pose(1.1 * AGREE_M, 0), pose(0, 1.1 * AGREE_DEG), pose(0, 180)):
+        assert support_order(inliers, fitness, [near[0], near[1], other, None]) == [0, 1, 2, 3]
+    assert support_order([], [], []) == []
+
+
+def test_given_the_candidates_poses_the_fine_step_goes_to_the_place_they_agree_on(clouds):
+    """The second best candidate twice (two map entries of one place), both placing the query
+    alike, and the best one alone far away: the fine step refines the first of the pair, exactly
+    as when all are refined; without poses, the best."""
+    from registration import support
+
+    q, cands = clouds
+    coarse = verify_candidates(q, cands, RegistrationConfig(fine_method="none"))
+    own = [support(r.inliers, r.fitness) for r in coarse]
+    best, second = sorted(range(len(cands)), key=lambda i: -own[i])[:2]
+    assert 2 * own[second] > own[best]  # KITTI 00/4 and 00/9 from 00/0
+    cands = [*cands, cands[second]]
+    coarse.append(coarse[second])
+    every = verify_candidates(q, cands, RegistrationConfig(fine_candidates=None))
+    far = np.eye(4)
+    far[0, 3] = 500.0
+    # each candidate's pose in the map puts the query at the origin through its global estimate
+    poses = [far if i == best else np.linalg.inv(coarse[i].transform) for i in range(len(cands))]
+    chosen = verify_candidates(q, cands, RegistrationConfig(fine_order="support"), poses=poses)
+    assert [r.refined for r in chosen] == [i == second for i in range(len(cands))]
+    np.testing.assert_array_equal(chosen[second].transform, every[second].transform)
+    alone = verify_candidates(q, cands, RegistrationConfig(fine_order="support"))
+    assert [r.refined for r in alone] == [i == best for i in range(len(cands))]

@@ -317,7 +317,7 @@ def test_more_candidates_are_registered_only_where_the_first_k_leave_the_query_u
     registered = []
     real = registration.verify_candidates
     monkeypatch.setattr(registration, "verify_candidates",
-                        lambda query, clouds, cfg: registered.append(len(clouds)) or real(query, clouds, cfg))
+                        lambda query, clouds, cfg, **kw: registered.append(len(clouds)) or real(query, clouds, cfg, **kw))
     kept = rerank_by_registration(scans, setting, settled, k=2, more_k=4)
     assert registered == [2] and kept.found[q][2:].tolist() == [far[1], far[2]]
     with pytest.raises(ValueError, match="above k"):
@@ -337,7 +337,7 @@ def test_per_sensor_depth_registers_a_livox_querys_25_and_keeps_k_for_other_labe
     registered = []
     real = registration.verify_candidates
     monkeypatch.setattr(registration, "verify_candidates",
-                        lambda query, clouds, cfg: registered.append(len(clouds)) or real(query, clouds, cfg))
+                        lambda query, clouds, cfg, **kw: registered.append(len(clouds)) or real(query, clouds, cfg, **kw))
     setting = RotationSetting.parse("none")
     for label, want, first in (("livox", [4], {near}), ("kitti", [2], {far[0], far[1]}),
                                ("livox:handheld", [4], {near})):
