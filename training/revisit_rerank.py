@@ -55,6 +55,7 @@ class Reranked(NamedTuple):
     top1_distance: np.ndarray  # (n,) minus the top-1's inliers; NaN without an answer
     pose_error: np.ndarray  # (n, 2) metres and degrees of the top-1's pose; NaN without one
     found_near: list[np.ndarray]  # the top k by distance from the verified pose (and the pool's nearest)
+    top1_inliers: np.ndarray | None = None  # (n,) the top-1's inliers (what the uncalibrated status is judged on)
 
     def localised(self) -> np.ndarray:
         """(n,) bool: the top-1's pose within LOCALISED_M and LOCALISED_DEG of the truth."""
@@ -168,6 +169,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
     near: list[np.ndarray] = []
     positions = np.array([s.pose[:3, 3] for s in scans])  # once: each query's pool may be every scan
     top1 = np.full(len(found), np.nan)
+    top1_inliers = np.zeros(len(found), np.int64)
     pose_error = np.full((len(found), 2), np.nan)
     turn: dict[int, np.ndarray] = {}
 
@@ -212,6 +214,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         inliers, fitness = inliers[:n], fitness[:n]
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -support(inliers[order[0]], fitness[order[0]])
+        top1_inliers[i] = inliers[order[0]]
         ranked = head[order]
         if order[0] in transforms:
             c = int(head[order[0]])
@@ -231,7 +234,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         near.append(np.concatenate([ranked, tail]))
         bar.update(1)
     bar.close()
-    return Reranked(out, top1, pose_error, near)
+    return Reranked(out, top1, pose_error, near, top1_inliers)
 
 
 def registration_config_for(profile: str | None):
