@@ -38,6 +38,7 @@ def test_build_info_verify_query_remove_add(tmp_path, capsys, small_map, patched
     idx = tmp_path / "idx"
     code, out, _ = _run(capsys, "build", map_dir, "--out", idx, "--no-progress", "--batch-size", "4")
     assert code == 0 and "index kind: flat (auto:" in out and "16 submaps" in out
+    assert f"`rpr-index calibrate {idx}` fits it" in out
 
     code, out, _ = _run(capsys, "info", idx, "--json")
     info = json.loads(out)

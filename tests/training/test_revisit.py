@@ -261,6 +261,7 @@ def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_fi
     out, top1 = rr.found, rr.top1_distance
     assert out[q][0] == near and set(out[q][1:3].tolist()) == {far[0], far[1]} and out[q][3] == far[2]
     assert top1[q] < -10 and np.isnan(top1[0])
+    assert rr.top1_inliers[q] >= -top1[q] and rr.top1_inliers[0] == 0  # support = inliers x fitness <= inliers
     # the answer's pose: the candidate's pose and the registration, both scans turned 180 deg
     assert rr.pose_error[q, 0] < 0.3 and rr.pose_error[q, 1] < 2 and rr.localised()[q]
     assert np.isnan(rr.pose_error[0]).all() and not rr.localised()[0]
