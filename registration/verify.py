@@ -167,12 +167,12 @@ def agreeing_support(inliers: Sequence[float], fitness: Sequence[float], poses: 
     Neighbouring map entries of the right place each register the query to the same pose; a
     wrong match (a flip on a symmetric street, a look-alike corner) stands alone or with a
     different pose. Measured in the CHANGELOG (issue 11, "agreeing support")."""
+    return _grouped(inliers, fitness, poses, agree_m, agree_deg)[2]
+
+
+def _grouped(inliers, fitness, poses, agree_m: float, agree_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(own support (n,), agreement (n, n) bool, agreeing support (n,)); each pose agrees with itself."""
     own = np.array([support(i, f) for i, f in zip(inliers, fitness, strict=True)], np.float64)
-    return _agreement(poses, agree_m, agree_deg).astype(np.float64) @ own
-
-
-def _agreement(poses: Sequence[np.ndarray | None], agree_m: float, agree_deg: float) -> np.ndarray:
-    """(n, n) bool: poses i and j within ``agree_m`` and ``agree_deg`` (each agrees with itself)."""
     ok = np.array([p is not None for p in poses], bool)
     t = np.array([p[:3, 3] if p is not None else np.zeros(3) for p in poses], np.float64).reshape(-1, 3)
     r = np.array([p[:3, :3] if p is not None else np.eye(3) for p in poses], np.float64).reshape(-1, 3, 3)
@@ -180,7 +180,7 @@ def _agreement(poses: Sequence[np.ndarray | None], agree_m: float, agree_deg: fl
     cos = (np.einsum("aij,bij->ab", r, r) - 1.0) / 2.0  # trace(Ra^T Rb) = 1 + 2 cos(angle)
     agree = near & (cos >= np.cos(np.radians(agree_deg))) & np.outer(ok, ok)
     np.fill_diagonal(agree, True)
-    return agree
+    return own, agree, agree.astype(np.float64) @ own
 
 
 def support_order(inliers: Sequence[float], fitness: Sequence[float],
@@ -193,11 +193,10 @@ def support_order(inliers: Sequence[float], fitness: Sequence[float],
     the registrations that agree with the best agreed: the poses agreeing say which place, the
     best registration among them gives the pose (and is the one the fine step refines).
     """
-    own = [support(i, f) for i, f in zip(inliers, fitness, strict=True)]
     if poses is None:
+        own = [support(i, f) for i, f in zip(inliers, fitness, strict=True)]
         return sorted(range(len(own)), key=lambda i: (-own[i], -inliers[i], i))
-    agree = _agreement(poses, AGREE_M, AGREE_DEG)
-    group = agree.astype(np.float64) @ np.asarray(own, np.float64)
+    own, agree, group = _grouped(inliers, fitness, poses, AGREE_M, AGREE_DEG)
     order = sorted(range(len(own)), key=lambda i: (-group[i], -own[i], -inliers[i], i))
     if order:
         lead = min(np.flatnonzero(agree[order[0]]), key=lambda i: (-own[i], -inliers[i], i))
