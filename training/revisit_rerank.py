@@ -52,7 +52,7 @@ class Reranked(NamedTuple):
     """What :func:`rerank_by_registration` gives back, indexed like its ``found``."""
 
     found: list[np.ndarray]  # candidate indices, the top k re-ordered
-    top1_distance: np.ndarray  # (n,) minus the top-1's inliers; NaN without an answer
+    top1_distance: np.ndarray  # (n,) minus the top-1's support (inliers x fitness); NaN without an answer
     pose_error: np.ndarray  # (n, 2) metres and degrees of the top-1's pose; NaN without one
     found_near: list[np.ndarray]  # the top k by distance from the verified pose (and the pool's nearest)
     top1_inliers: np.ndarray | None = None  # (n,) the top-1's inliers (what the uncalibrated status is judged on)
@@ -160,8 +160,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             c = cfg_of(int(cand[group[0]]))
             query = cloud(i, c)
             if query is not None:
-                poses = [scans[int(cand[j])].pose @ np.linalg.inv(rotation(int(cand[j]))) for j in group] \
-                    if agreeing else None  # the candidates' (turned) frames in the map
+                poses = [map_frame(int(cand[j])) for j in group] if agreeing else None
                 _register_ranks(query, [(j, cloud(int(cand[j]), c)) for j in group], c, verify_candidates, scores,
                                 poses)
 
@@ -178,13 +177,18 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             turn[i] = np.eye(4)
             turn[i][:3, :3] = rotation_of(setting, scans[i].key, seed)
         return turn[i]
+
+    def map_frame(c: int) -> np.ndarray:
+        """4x4: scan ``c``'s turned frame in the map (a transform onto it composes to a map pose)."""
+        return scans[c].pose @ np.linalg.inv(rotation(c))
+
     def order_of(i: int, cand: np.ndarray, m: int, scores: tuple) -> list[int]:
         """Query ``i``'s first ``m`` candidates in the uncalibrated map's order."""
         inliers, fitness, transforms = scores
         if not agreeing:
             return support_order(inliers[:m], fitness[:m])
-        poses = [scans[int(cand[j])].pose @ np.linalg.inv(rotation(int(cand[j]))) @ transforms[j] @ rotation(i)
-                 if j in transforms else None for j in range(m)]
+        poses = [map_frame(int(cand[j])) @ transforms[j] @ rotation(i) if j in transforms else None
+                 for j in range(m)]
         return support_order(inliers[:m], fitness[:m], poses)
 
     bar = _bar(sum(1 for f in found if len(f)), f"re-ranking ({setting.label})", progress)
@@ -219,7 +223,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         if order[0] in transforms:
             c = int(head[order[0]])
             # the transform takes the turned query into the turned candidate's frame
-            est = scans[c].pose @ np.linalg.inv(rotation(c)) @ transforms[order[0]] @ rotation(i)
+            est = map_frame(c) @ transforms[order[0]] @ rotation(i)
             pose_error[i] = _pose_error(est, scans[i].pose)
             if inliers[order[0]] >= trusted_inliers:
                 ranked = ranked[order_near_pose(positions[ranked], est[:3, 3])]
