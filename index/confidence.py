@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from registration import pose_agreement
+
 FEATURES: tuple[str, ...] = ("log_inliers", "inlier_ratio", "fitness", "rmse", "runner_up", "support", "offset_m")
 AMBIGUOUS_DISTANCE_M = 10.0  # two candidates farther apart than this are different places
 AGREE_M = 1.0  # two candidates' poses of the query closer than this (and AGREE_DEG) agree
@@ -63,11 +65,6 @@ class Scored:
     pose: np.ndarray | None
 
 
-def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
-    c = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
-
-
 def candidate_features(candidates: Sequence[Scored]) -> np.ndarray:
     """(n, len(FEATURES)) features of each candidate of one query, in :data:`FEATURES` order."""
     n = len(candidates)
@@ -77,15 +74,11 @@ def candidate_features(candidates: Sequence[Scored]) -> np.ndarray:
     pos = np.array([c.position for c in candidates], np.float64)
     log_inl = np.log1p(np.array([max(c.inliers, 0) for c in candidates], np.float64))
     apart = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2) > AMBIGUOUS_DISTANCE_M
+    agree = pose_agreement([c.pose for c in candidates], AGREE_M, AGREE_DEG)
     for i, c in enumerate(candidates):
         others = log_inl[apart[i]]
         runner = float(others.max()) if len(others) else 0.0
-        support = 0
-        if c.pose is not None:
-            for j, o in enumerate(candidates):
-                if j != i and o.pose is not None and np.linalg.norm(c.pose[:3, 3] - o.pose[:3, 3]) <= AGREE_M \
-                        and _rotation_deg(c.pose, o.pose) <= AGREE_DEG:
-                    support += 1
+        support = int(agree[i].sum()) - 1 if c.pose is not None else 0  # the others that agree
         rmse = c.rmse if math.isfinite(c.rmse) else RMSE_CAP_M
         offset = c.offset_m if math.isfinite(c.offset_m) else 0.0
         out[i] = (log_inl[i], c.inliers / max(c.correspondences, 1), c.fitness, min(rmse, RMSE_CAP_M),

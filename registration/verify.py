@@ -170,16 +170,24 @@ def agreeing_support(inliers: Sequence[float], fitness: Sequence[float], poses: 
     return _grouped(inliers, fitness, poses, agree_m, agree_deg)[2]
 
 
-def _grouped(inliers, fitness, poses, agree_m: float, agree_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(own support (n,), agreement (n, n) bool, agreeing support (n,)); each pose agrees with itself."""
-    own = np.array([support(i, f) for i, f in zip(inliers, fitness, strict=True)], np.float64)
+def pose_agreement(poses: Sequence[np.ndarray | None], agree_m: float, agree_deg: float) -> np.ndarray:
+    """(n, n) bool: poses i and j (4x4) within ``agree_m`` metres and ``agree_deg`` degrees of each
+    other; each agrees with itself, a None pose with nothing else. Also the calibrated model's
+    ``support`` feature (:mod:`index.confidence`, its own tolerances)."""
     ok = np.array([p is not None for p in poses], bool)
     t = np.array([p[:3, 3] if p is not None else np.zeros(3) for p in poses], np.float64).reshape(-1, 3)
     r = np.array([p[:3, :3] if p is not None else np.eye(3) for p in poses], np.float64).reshape(-1, 3, 3)
     near = np.linalg.norm(t[:, None] - t[None], axis=2) <= agree_m
-    cos = (np.einsum("aij,bij->ab", r, r) - 1.0) / 2.0  # trace(Ra^T Rb) = 1 + 2 cos(angle)
-    agree = near & (cos >= np.cos(np.radians(agree_deg))) & np.outer(ok, ok)
+    cos = np.clip((np.einsum("aij,bij->ab", r, r) - 1.0) / 2.0, -1.0, 1.0)  # trace(Ra^T Rb) = 1 + 2 cos
+    agree = near & (np.degrees(np.arccos(cos)) <= agree_deg) & np.outer(ok, ok)
     np.fill_diagonal(agree, True)
+    return agree
+
+
+def _grouped(inliers, fitness, poses, agree_m: float, agree_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(own support (n,), agreement (n, n) bool, agreeing support (n,))."""
+    own = np.array([support(i, f) for i, f in zip(inliers, fitness, strict=True)], np.float64)
+    agree = pose_agreement(poses, agree_m, agree_deg)
     return own, agree, agree.astype(np.float64) @ own
 
 
