@@ -386,3 +386,35 @@ def test_given_the_candidates_poses_the_fine_step_goes_to_the_place_they_agree_o
     np.testing.assert_array_equal(chosen[second].transform, every[second].transform)
     alone = verify_candidates(q, cands, RegistrationConfig(fine_order="support"))
     assert [r.refined for r in alone] == [i == best for i in range(len(cands))]
+
+
+def test_pose_agreement_equals_the_pairwise_reference():
+    """The vectorised agreement against a loop over pairs (distance, then the angle of
+    Ra^T Rb), on poses scattered about the tolerances, some missing."""
+    from scipy.spatial.transform import Rotation
+
+    from registration import pose_agreement
+
+    rng = np.random.default_rng(0)
+    seen = set()
+
+    def angle_deg(a, b):
+        return np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1)))
+
+    for _ in range(60):
+        base = Rotation.random(random_state=rng).as_matrix()
+        poses = []
+        for _ in range(rng.integers(1, 10)):
+            if rng.random() < 0.15:
+                poses.append(None)
+                continue
+            p = np.eye(4)
+            p[:3, :3] = base @ Rotation.from_euler("xyz", rng.normal(0, 4, 3), degrees=True).as_matrix()
+            p[:3, 3] = rng.normal(0, 1.0, 3)
+            poses.append(p)
+        want = np.array([[i == j or (a is not None and b is not None and np.linalg.norm(a[:3, 3] - b[:3, 3]) <= 1.0
+                                     and angle_deg(a, b) <= 5.0) for j, b in enumerate(poses)]
+                         for i, a in enumerate(poses)])
+        assert np.array_equal(pose_agreement(poses, 1.0, 5.0), want)
+        seen |= set(want[~np.eye(len(poses), dtype=bool)].tolist())
+    assert seen == {True, False}  # the poses met both sides of the tolerances
