@@ -65,11 +65,8 @@ def descriptor_ranks(scans, data, queries) -> list[dict[int, int]]:
     from training.evaluate_cli import build_method
 
     clouds, _ = revisit.prepare_all(scans, RotationSetting.parse("none"))
-    valid = np.array([c is not None for c in clouds])
     method = build_method("rprnet", None)
-    emb = method.embed_all([c for c in clouds if c is not None])
-    desc = np.zeros((len(clouds), emb.shape[1]), emb.dtype)
-    desc[valid] = emb
+    desc, valid = revisit.embed_prepared(method, clouds)
     # every scan's search (the function takes scan i's descriptor for list entry i), the queries' kept
     found, _ = revisit.search_candidates(method, desc, valid, data.candidates, k=SEARCH_DEPTH)
     return [{int(c): r for r, c in enumerate(found[i])} for i in queries]

@@ -59,10 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     for text in args.rotation or ["none", "so3"]:
         setting = RotationSetting.parse(text)
         clouds, _ = revisit.prepare_all(scans, setting)
-        valid = np.array([c is not None for c in clouds])
-        emb = method.embed_all([c for c in clouds if c is not None])
-        desc = np.zeros((len(clouds), emb.shape[1]), emb.dtype)
-        desc[valid] = emb
+        desc, valid = revisit.embed_prepared(method, clouds)
         found, _ = revisit.search_candidates(method, desc, valid, data.candidates)
         unmapped = np.array([valid[i] and len(c) > 0 and np.linalg.norm(pos[c] - pos[i], axis=1).min() > args.unmapped_m
                              for i, c in enumerate(data.candidates)])

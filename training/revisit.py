@@ -501,6 +501,17 @@ def _thin_curve(precision: list[float], recall: list[float], points: int = 101) 
 # --------------------------------------------------------------------------- retrieval
 
 
+def embed_prepared(method, clouds: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+    """``(descriptors, valid)``: a row per cloud of :func:`prepare_all` (zeros where it refused
+    the scan, ``valid`` False), in the layout :func:`search_candidates` takes."""
+    valid = np.array([c is not None for c in clouds], bool)
+    ok = [c for c in clouds if c is not None]
+    emb = method.embed_all(ok) if ok else np.zeros((0, 1))
+    desc = np.zeros((len(clouds), *emb.shape[1:]), dtype=emb.dtype)
+    desc[valid] = emb
+    return desc, valid
+
+
 def search_candidates(method, descriptors: np.ndarray, valid: np.ndarray, candidates: Sequence[np.ndarray],
                       k: int = max(RECALL_AT)) -> tuple[list[np.ndarray], np.ndarray]:
     """Each query's best ``k`` among its own candidates (the method's retrieval) and top-1 distance.
@@ -591,12 +602,9 @@ def evaluate_revisits(methods: Sequence, data: RevisitData, settings: Sequence[s
         valid = np.array([c is not None for c in clouds])
         if on_prepared is not None:
             on_prepared(setting, clouds)
-        ok = [c for c in clouds if c is not None]
         for method in methods:
             t0 = time.perf_counter()
-            emb = method.embed_all(ok) if ok else np.zeros((0, 1))
-            desc = np.zeros((len(clouds), *emb.shape[1:]), dtype=emb.dtype)
-            desc[valid] = emb
+            desc, _ = embed_prepared(method, clouds)
             found, top1 = search_candidates(method, desc, valid, data.candidates)
             seconds = time.perf_counter() - t0
             timings[f"{method.name}/{setting.label}"] = round(seconds, 2)

@@ -403,3 +403,15 @@ def test_search_takes_one_candidate_set_per_scan_and_refuses_a_subset():
     assert top1.tolist() == pytest.approx([1.0, 1.0, 5.0])
     with pytest.raises(ValueError, match="one candidate set per scan"):  # the queries' sets alone
         search_candidates(method, desc, valid, [np.array([0, 1])])
+
+
+def test_embedding_prepared_clouds_gives_a_row_per_scan_and_zeros_where_prepare_refused():
+    from training.revisit import embed_prepared
+
+    method = Method("toy", embed=lambda c: c.mean(axis=1), batch_size=2)
+    clouds = [np.full((4, 3), 1.0), None, np.full((4, 3), 3.0), np.full((4, 3), 5.0)]
+    desc, valid = embed_prepared(method, clouds)
+    assert valid.tolist() == [True, False, True, True]
+    np.testing.assert_array_equal(desc, [[1, 1, 1], [0, 0, 0], [3, 3, 3], [5, 5, 5]])
+    desc, valid = embed_prepared(method, [None, None])
+    assert desc.shape[0] == 2 and not valid.any()
