@@ -167,7 +167,7 @@ def revisit_trials(mi: MapIndex, *, radius_m: float = 5.0, k: int = 10, max_quer
 
 def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: float = UNMAPPED_RADIUS_M, k: int = 10,
                  max_queries: int = 200, gap: int = 50, seed: int = 0, progress: bool = True,
-                 desc: str = "calibrating") -> list[dict]:
+                 desc: str = "calibrating", query_cloud=None) -> list[dict]:
     """Two trials per sampled entry, each its candidates' features and whether each is right.
 
     - ``revisit``: the entry searched among the entries it may find (other runs; with one run,
@@ -175,6 +175,10 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
     - ``held_out``: the same entry searched in the map *without its place*: every entry within
       ``unmapped_radius_m`` of it is left out, so every answer is wrong. These are the
       "unmapped" queries a deployed map gets, made from the map itself.
+
+    ``query_cloud``: where given, ``query_cloud(record) -> RegCloud | None`` is the sampled
+    entry's registration cloud as a query (None: the entry is not tried), e.g. its raw scan turned
+    by a random rotation (``training.default_calibration``); default: the entry's stored cloud.
 
     Returns one dict per trial: ``query`` (id), ``kind``, ``features`` (n, len(FEATURES)),
     ``right`` (n,) candidate within ``radius_m``, ``inliers``, ``fitness`` (n,), ``mapped``.
@@ -207,11 +211,13 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
         own = mi.cloud(q.id)
         if own is None:
             continue
+        query = RegCloud.from_compact(own.arrays) if query_cloud is None else query_cloud(q)
+        if query is None:
+            continue
         row = row_of[q.id]
         sims = vectors @ vectors[row]
         dist = np.linalg.norm(row_pos - row_pos[row], axis=1)
         allowed = row_run != q.run if several_runs else np.abs(row_order - row_order[row]) > gap
-        query = RegCloud.from_compact(own.arrays)
         for kind, keep in (("revisit", allowed), ("held_out", allowed & (dist > unmapped_radius_m))):
             rows = np.nonzero(keep)[0]
             if not len(rows):

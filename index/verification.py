@@ -12,8 +12,10 @@ the answer is ``unknown``, and two strong candidates at different places make it
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,10 +32,9 @@ from registration import (
 )
 from registration import prepare as prepare_registration
 
-# Uncalibrated maps: a logistic of the inlier count, centred where the measured KITTI revisits
-# (21-63 inliers) and unrelated pairs (at most 3) part (bench/registration.py); their candidates
-# are ordered by support (inliers x fitness, :func:`registration.support`). Calibrate a map to
-# replace both by its own fit.
+# Uncalibrated maps order their candidates by agreeing support (:func:`registration.support_order`)
+# and judge the first by the shipped model (:func:`shipped_default_calibration`). Calibrate a
+# map to replace both by its own fit.
 # Where the top verify_k leave a query unknown, the search's candidates up to this rank are
 # registered too (verify's more_ids; 0: never). Measured with `python -m training.calibration_eval
 # --more-k 25` on two held-out towns (CHANGELOG): R@1 after verification 84.8 -> 91.6 and
@@ -43,8 +44,31 @@ DEFAULT_VERIFY_MORE_K = 25
 # The verified pose looks up the map's entries this close (metres) for one nearer than the candidates.
 NEAR_POSE_RADIUS_M = 10.0
 
-DEFAULT_CALIBRATION: dict[str, Any] = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers", "calibrated": False,
-                       "target_precision": None, "samples": 0}
+# Before the shipped model, an uncalibrated map's status was this: 15 inliers of the candidate
+# that comes first. On held-out towns it called 18-43% of the places the map lacks `matched` or
+# `ambiguous` (eval/unmapped-status/). Kept to compare against (training.calibration_eval --judge legacy).
+LEGACY_DEFAULT_CALIBRATION: dict[str, Any] = {"a": 0.5, "b": -5.0, "threshold": 0.9, "feature": "inliers",
+                                              "calibrated": False, "target_precision": None, "samples": 0}
+DEFAULT_CALIBRATION_FILE = Path(__file__).with_name("default_calibration.json")
+
+
+def shipped_default_calibration(path: Path = DEFAULT_CALIBRATION_FILE) -> dict[str, Any]:
+    """The confidence model a map nobody calibrated judges its status by (``path``).
+
+    :mod:`index.confidence`'s logistic model, fitted as ``rpr-index calibrate`` fits a map's own,
+    but pooled over maps of four sensor profiles of a simulated town of a training seed
+    (``python -m training.default_calibration``; the file records how, and its out-of-fold
+    figures). It keeps ``"calibrated": false``: such a map still orders its candidates by agreeing
+    support and refines the first; only the status is the model's. ``rpr-index calibrate``
+    replaces it by the map's own fit.
+    """
+    cal = json.loads(path.read_text())
+    if cal.get("model") != "logistic" or cal.get("calibrated") is not False or "threshold" not in cal:
+        raise ValueError(f"{path}: not an uncalibrated default (a logistic model with calibrated false)")
+    return cal
+
+
+DEFAULT_CALIBRATION: dict[str, Any] = shipped_default_calibration()
 
 
 @dataclass(frozen=True)
@@ -331,8 +355,8 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     out = _scored(searched, records_by_id, calibration)
     if is_uncalibrated(calibration):
         # a map never calibrated: by support (inliers x fitness) summed over the candidates whose
-        # poses of the query agree; the status is still judged on the inlier logistic of the
-        # candidate that comes first
+        # poses of the query agree; the status is judged on the confidence of the candidate that
+        # comes first (the shipped model's, or the legacy inlier bar's)
         out.sort(key=lambda v: v.rank_before)  # the search's order breaks ties
         out = [out[i] for i in support_order([v.inliers for v in out], [v.fitness for v in out],
                                              [v.pose for v in out])]

@@ -19,7 +19,7 @@ from index.confidence import (
 )
 from index.errors import IndexError_
 from index.verification import (
-    DEFAULT_CALIBRATION,
+    LEGACY_DEFAULT_CALIBRATION,
     confidence_of,
     fit_logistic,
     threshold_for_precision,
@@ -147,8 +147,8 @@ def test_an_old_calibration_means_what_it_meant():
     assert got == pytest.approx([confidence_of(i, 0.0, old) for i in inliers])
     feats[:, F["log_inliers"]] = np.log1p(inliers)  # without the raw counts: from the features
     assert confidence(feats, old) == pytest.approx(got)
-    assert confidence(feats, DEFAULT_CALIBRATION, inliers=inliers) == pytest.approx(
-        [confidence_of(i, 0.0, DEFAULT_CALIBRATION) for i in inliers])
+    assert confidence(feats, LEGACY_DEFAULT_CALIBRATION, inliers=inliers) == pytest.approx(
+        [confidence_of(i, 0.0, LEGACY_DEFAULT_CALIBRATION) for i in inliers])
     fit_old = {"a": 4.0, "b": -2.0, "feature": "fitness", "threshold": 0.5}
     assert confidence(feats, fit_old, fitness=[0.5] * 5) == pytest.approx([0.5] * 5)
 

@@ -96,11 +96,11 @@ def test_the_entry_nearest_the_verified_pose_comes_first(inliers):
     """The best registration (entry 0, 7 m behind the query) places the query at x = 7; entry 1
     sits at x = 6.5 with fewer inliers: entry 1 first, the pose still entry 0's, matched (40) or
     not (8). Below the fine step's 5 inliers the pose orders nothing: the score's order stands."""
-    from index.verification import DEFAULT_CALIBRATION, rescore
+    from index.verification import LEGACY_DEFAULT_CALIBRATION, rescore
 
     records = {0: _record(0, 0.0), 1: _record(1, 6.5), 2: _record(2, 30.0)}
     cands = [_candidate(0, inliers, 7.0), _candidate(1, inliers // 2, 7.1), _candidate(2, 1, 7.0)]
-    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    verdict = rescore(cands, records, LEGACY_DEFAULT_CALIBRATION)
     assert verdict.best.id == 0 and verdict.best.pose[0, 3] == 7.0
     assert verdict.status == ("matched" if inliers == 40 else "unknown")
     assert [c.id for c in verdict.candidates] == ([1, 0, 2] if inliers >= 5 else [0, 1, 2])
@@ -132,13 +132,13 @@ def test_an_entry_added_at_the_pose_is_listed_but_does_not_vouch_for_it():
     confidence and pose stay entry 0's: picked for agreeing with the pose, it cannot confirm it."""
     from dataclasses import replace
 
-    from index.verification import DEFAULT_CALIBRATION, rescore
+    from index.verification import LEGACY_DEFAULT_CALIBRATION, rescore
 
     records = {0: _record(0, 0.0), 1: _record(1, 30.0), 5: _record(5, 7.2)}
     searched = [_candidate(0, 8, 7.0), _candidate(1, 2, 7.0)]
     added = replace(_candidate(5, 60, 7.0), rank_before=-1)
-    alone = rescore(searched, records, DEFAULT_CALIBRATION)
-    verdict = rescore([*searched, added], records, DEFAULT_CALIBRATION)
+    alone = rescore(searched, records, LEGACY_DEFAULT_CALIBRATION)
+    verdict = rescore([*searched, added], records, LEGACY_DEFAULT_CALIBRATION)
     assert (verdict.status, verdict.confidence, verdict.best.id) == (alone.status, alone.confidence, 0)
     assert verdict.status == "unknown" and [c.id for c in verdict.candidates] == [5, 0, 1]
     assert verdict.candidates[0].confidence > 0.9  # its own check is scored as any candidate's
@@ -289,21 +289,21 @@ def test_an_uncalibrated_map_ranks_by_inliers_times_fitness_a_calibrated_one_by_
     fitted (``calibrated``) keeps ordering by its confidence: entry 0 first."""
     from dataclasses import replace
 
-    from index.verification import DEFAULT_CALIBRATION, rescore
+    from index.verification import LEGACY_DEFAULT_CALIBRATION, rescore
     from registration import support
 
     assert support(40, 0.2) == 8.0 and support(25, 0.8) == 20.0
     records = {0: _record(0, 0.0), 1: _record(1, 30.0)}
     cands = [replace(_candidate(0, 40, 0.0), fitness=0.2), replace(_candidate(1, 25, 30.0), fitness=0.8)]
-    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    verdict = rescore(cands, records, LEGACY_DEFAULT_CALIBRATION)
     assert verdict.best.id == 1 and verdict.status == "ambiguous"
-    fitted = {**DEFAULT_CALIBRATION, "calibrated": True}
+    fitted = {**LEGACY_DEFAULT_CALIBRATION, "calibrated": True}
     assert rescore(cands, records, fitted).best.id == 0
     # the answer first by support is judged on its own inliers: 12 (below the bar of 15) is unknown,
     # though a candidate behind it has 40
     cands[1] = replace(cands[1], inliers=12, fitness=0.9)
     records[1] = _record(1, 0.5)
-    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    verdict = rescore(cands, records, LEGACY_DEFAULT_CALIBRATION)
     assert verdict.best.id == 1 and verdict.status == "unknown"
 
 
@@ -329,7 +329,7 @@ def test_an_uncalibrated_map_refines_its_first_by_support_a_calibrated_one_its_m
     """The fine step goes to the candidate the map's order will put first: by support where
     the map was never calibrated (``fine_order="support"``), by global inliers where it was."""
     import index.verification as verification
-    from index.verification import DEFAULT_CALIBRATION
+    from index.verification import LEGACY_DEFAULT_CALIBRATION
 
     orders: list[str] = []
     real = verification.verify_candidates
@@ -345,7 +345,7 @@ def test_an_uncalibrated_map_refines_its_first_by_support_a_calibrated_one_its_m
         plain = verify(mi, points, [4, 6, 2])
         assert set(orders) == {"support"} and plain.best.id in (4, 6)
         orders.clear()
-        fitted = verify(mi, points, [4, 6, 2], calibration={**DEFAULT_CALIBRATION, "calibrated": True})
+        fitted = verify(mi, points, [4, 6, 2], calibration={**LEGACY_DEFAULT_CALIBRATION, "calibrated": True})
         assert set(orders) == {"inliers"} and fitted.best.id in (4, 6)
 
 
@@ -372,7 +372,7 @@ def test_an_uncalibrated_map_answers_the_place_its_candidates_agree_on():
     keeps its confidence order."""
     from dataclasses import replace
 
-    from index.verification import DEFAULT_CALIBRATION, rescore
+    from index.verification import LEGACY_DEFAULT_CALIBRATION, rescore
     from model.rotation import yaw_matrix
 
     def pose(x, y, yaw_deg):
@@ -386,10 +386,10 @@ def test_an_uncalibrated_map_answers_the_place_its_candidates_agree_on():
              replace(_candidate(2, 12, 0.0), fitness=0.578, pose=pose(214.9, 181.5, 178.7)),
              replace(_candidate(3, 8, 0.0), fitness=0.281, pose=pose(215.6, 181.8, -176.7))]
     records = {0: _record(0, 208.6), 1: _record(1, 215.7), 2: _record(2, 210.6), 3: _record(3, 209.7)}
-    verdict = rescore(cands, records, DEFAULT_CALIBRATION)
+    verdict = rescore(cands, records, LEGACY_DEFAULT_CALIBRATION)
     assert verdict.best.id == 1
     np.testing.assert_array_equal(verdict.best.pose, cands[1].pose)
     # alone (the others turned away from one another), entry 0 leads again
     apart = [cands[0]] + [replace(c, pose=pose(214.7 + 10 * n, 181.2, 179.2)) for n, c in enumerate(cands[1:])]
-    assert rescore(apart, records, DEFAULT_CALIBRATION).best.id == 0
-    assert rescore(cands, records, {**DEFAULT_CALIBRATION, "calibrated": True}).best.id == 0
+    assert rescore(apart, records, LEGACY_DEFAULT_CALIBRATION).best.id == 0
+    assert rescore(cands, records, {**LEGACY_DEFAULT_CALIBRATION, "calibrated": True}).best.id == 0
