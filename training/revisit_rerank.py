@@ -55,7 +55,10 @@ class Reranked(NamedTuple):
     top1_distance: np.ndarray  # (n,) minus the top-1's support (inliers x fitness); NaN without an answer
     pose_error: np.ndarray  # (n, 2) metres and degrees of the top-1's pose; NaN without one
     found_near: list[np.ndarray]  # the top k by distance from the verified pose (and the pool's nearest)
-    top1_inliers: np.ndarray | None = None  # (n,) the top-1's inliers (what the uncalibrated status is judged on)
+    top1_inliers: np.ndarray | None = None  # (n,) the top-1's inliers
+    # (n,) the top-1's confidence under the uncalibrated default, judged among the registered
+    # candidates as the service judges it (index.verification.rescore); NaN without an answer
+    top1_confidence: np.ndarray | None = None
 
     def localised(self) -> np.ndarray:
         """(n,) bool: the top-1's pose within LOCALISED_M and LOCALISED_DEG of the truth."""
@@ -67,7 +70,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
                            seed: int = 0, config=None, progress: bool = False,
                            trusted_inliers: int | None = None,
                            pools: Sequence[np.ndarray] | None = None, more_k: int = 0,
-                           per_sensor_k: bool = False, agreeing: bool = True) -> Reranked:
+                           per_sensor_k: bool = False, agreeing: bool = True,
+                           calibration: dict | None = None) -> Reranked:
     """Each query's top ``k`` re-ordered by registration onto the query.
 
     Args:
@@ -84,10 +88,10 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             ``found_near`` (default: the config's ``fine_min_inliers``, as the service does).
         pools: per query, every scan it may be answered with (the protocol's candidates): where
             given, the pool's scan nearest the pose may come to the top.
-        more_k: where the top ``k``'s best registration leaves the query ``unknown`` under the
-            uncalibrated default (:data:`index.verification.DEFAULT_CALIBRATION`: fewer than 15
-            inliers), the list's candidates up to this rank are registered too and re-ordered
-            with the first ``k``, as the service's ``verify_more_k`` (0: off).
+        more_k: where the top ``k``'s first candidate leaves the query ``unknown`` under the
+            uncalibrated default (``calibration``), the list's candidates up to this rank are
+            registered too and re-ordered with the first ``k``, as the service's
+            ``verify_more_k`` (0: off).
         per_sensor_k: a query of a sensor profile :mod:`model.sensors` knows registers that
             profile's number of candidates (:func:`model.sensors.verify_depth`: ``livox`` 25, the
             others 10) instead of ``k``, as a map built with ``rpr-index build --sensor`` verifies
@@ -95,6 +99,8 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         agreeing: order (and refine the first) by :func:`registration.agreeing_support`, each
             candidate's support plus that of the others whose pose of the query agrees with its
             own, as an uncalibrated map does; False: by each candidate's own support.
+        calibration: what the first candidate's status is judged by (``top1_confidence``, the
+            deeper pass): default :data:`index.verification.DEFAULT_CALIBRATION`.
 
     Returns:
         A :class:`Reranked`.
@@ -127,7 +133,10 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         if p not in by_profile:  # refined as an uncalibrated map refines: its first by support
             by_profile[p] = replace(registration_config_for(p), fine_order="support")
         return by_profile[p]
-    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M, confidence_of
+    from index.confidence import Scored, candidate_features, confidence
+    from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M
+
+    cal = calibration or DEFAULT_CALIBRATION
     from model.sensors import names_a_sensor, verify_depth
     from registration import support, support_order
 
@@ -169,6 +178,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
     positions = np.array([s.pose[:3, 3] for s in scans])  # once: each query's pool may be every scan
     top1 = np.full(len(found), np.nan)
     top1_inliers = np.zeros(len(found), np.int64)
+    top1_confidence = np.full(len(found), np.nan)
     pose_error = np.full((len(found), 2), np.nan)
     turn: dict[int, np.ndarray] = {}
 
@@ -184,12 +194,27 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
 
     def order_of(i: int, cand: np.ndarray, m: int, scores: tuple) -> list[int]:
         """Query ``i``'s first ``m`` candidates in the uncalibrated map's order."""
-        inliers, fitness, transforms = scores
+        inliers, fitness, transforms, _ = scores
         if not agreeing:
             return support_order(inliers[:m], fitness[:m])
-        poses = [map_frame(int(cand[j])) @ transforms[j] @ rotation(i) if j in transforms else None
-                 for j in range(m)]
-        return support_order(inliers[:m], fitness[:m], poses)
+        return support_order(inliers[:m], fitness[:m], poses_of(i, cand, m, transforms))
+
+    def poses_of(i: int, cand: np.ndarray, m: int, transforms: dict) -> list:
+        """Query ``i``'s pose in the map through each of its first ``m`` candidates (None: not registered)."""
+        return [map_frame(int(cand[j])) @ transforms[j] @ rotation(i) if j in transforms else None
+                for j in range(m)]
+
+    def first_confidence(i: int, cand: np.ndarray, m: int, first: int, scores: tuple) -> float:
+        """The confidence of candidate ``first`` under ``cal``, its features among the first ``m``."""
+        inliers, fitness, transforms, results = scores
+        poses = poses_of(i, cand, m, transforms)
+        scored = [Scored(inliers=int(inliers[j]), correspondences=results[j].correspondences if j in results else 0,
+                         fitness=float(fitness[j]), rmse=results[j].rmse if j in results else float("nan"),
+                         offset_m=float(np.linalg.norm(transforms[j][:3, 3])) if j in transforms else float("nan"),
+                         position=tuple(positions[int(cand[j])]), pose=poses[j]) for j in range(m)]
+        conf = confidence(candidate_features(scored), cal, inliers=[s.inliers for s in scored],
+                          fitness=[s.fitness for s in scored])
+        return float(conf[first])
 
     bar = _bar(sum(1 for f in found if len(f)), f"re-ranking ({setting.label})", progress)
     for i, cand in enumerate(found):
@@ -205,11 +230,10 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         transforms: dict[int, np.ndarray] = {}
 
         n = min(ki, depth)
-        scores = (inliers, fitness, transforms)
+        scores = (inliers, fitness, transforms, {})
         register(i, cand, range(n), scores)
         best = order_of(i, cand, n, scores)[0] if n else 0
-        if more_k > ki and depth > n and \
-                confidence_of(int(inliers[best]), float(fitness[best]), DEFAULT_CALIBRATION) < DEFAULT_CALIBRATION["threshold"]:
+        if more_k > ki and depth > n and first_confidence(i, cand, n, best, scores) < cal["threshold"]:
             # unknown on the first k: the next candidates too, as the service's verify_more_k
             register(i, cand, range(n, depth), scores)
             n = depth
@@ -219,6 +243,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         out.append(np.concatenate([head[order], tail]))
         top1[i] = -support(inliers[order[0]], fitness[order[0]])
         top1_inliers[i] = inliers[order[0]]
+        top1_confidence[i] = first_confidence(i, cand, n, order[0], scores)
         ranked = head[order]
         if order[0] in transforms:
             c = int(head[order[0]])
@@ -238,7 +263,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         near.append(np.concatenate([ranked, tail]))
         bar.update(1)
     bar.close()
-    return Reranked(out, top1, pose_error, near, top1_inliers)
+    return Reranked(out, top1, pose_error, near, top1_inliers, top1_confidence)
 
 
 def registration_config_for(profile: str | None):
@@ -269,14 +294,14 @@ def _register_ranks(query, ranked_clouds: list, cfg, verify_candidates, scores: 
                     poses: list | None = None) -> None:
     """Register ``query`` onto the ``(rank, cloud)`` pairs (None clouds skipped; ``poses``, the
     candidates' poses in the map, alongside) and write each rank's inliers, fitness and transform
-    into ``scores`` = (inliers, fitness, transforms)."""
-    inliers, fitness, transforms = scores
+    into ``scores`` = (inliers, fitness, transforms, results)."""
+    inliers, fitness, transforms, kept = scores
     usable = [(n, j, c) for n, (j, c) in enumerate(ranked_clouds) if c is not None]
     if usable:
         results = verify_candidates(query, [c for _, _, c in usable], cfg,
                                     poses=None if poses is None else [poses[n] for n, _, _ in usable])
         for (_, j, _), r in zip(usable, results, strict=True):
-            inliers[j], fitness[j], transforms[j] = r.inliers, r.fitness, r.transform
+            inliers[j], fitness[j], transforms[j], kept[j] = r.inliers, r.fitness, r.transform, r
 
 
 def order_near_pose(positions: np.ndarray, position: np.ndarray) -> np.ndarray:

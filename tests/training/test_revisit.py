@@ -250,6 +250,43 @@ def _revisit_behind_far_scans(toy):
     return scans, q, pos, near, far, found
 
 
+def test_the_reranked_first_is_judged_as_an_uncalibrated_map_judges_it(toy):
+    """``top1_confidence`` (what the deeper pass and the unmapped bench go on) equals the
+    confidence :func:`index.verification.rescore` gives the same registrations under the
+    shipped default, the answer first by agreeing support in both."""
+    from dataclasses import replace
+
+    from index.records import SubmapRecord
+    from index.verification import DEFAULT_CALIBRATION, VerifiedCandidate, rescore
+    from registration import prepare, verify_candidates
+    from training.revisit import rotated_scan, rotation_of
+    from training.revisit_rerank import registration_config_for, rerank_by_registration
+
+    scans, q, pos, near, far, found = _revisit_behind_far_scans(toy)
+    setting = RotationSetting.parse("yaw:180")
+    rr = rerank_by_registration(scans, setting, found, k=3)
+    cands = [far[0], far[1], near]
+    cfg = replace(registration_config_for(scans[q].profile), fine_order="support")
+    turn = {}
+    for i in (q, *cands):
+        turn[i] = np.eye(4)
+        turn[i][:3, :3] = rotation_of(setting, scans[i].key)
+    frame = {c: scans[c].pose @ np.linalg.inv(turn[c]) for c in cands}  # each turned scan's frame in the map
+    clouds = {i: prepare(rotated_scan(scans[i].read(), turn[i][:3, :3]), cfg) for i in (q, *cands)}
+    results = verify_candidates(clouds[q], [clouds[c] for c in cands], cfg, poses=[frame[c] for c in cands])
+    verified = [VerifiedCandidate(
+        id=c, rank_before=n, transform=r.transform, pose=frame[c] @ r.transform @ turn[q], fitness=r.fitness,
+        inliers=r.inliers, rmse=r.rmse, confidence=0.0, metric=True, time_ms=0.0, correspondences=r.correspondences,
+        offset_m=float(np.linalg.norm(r.transform[:3, 3]))) for n, (c, r) in enumerate(zip(cands, results, strict=True))]
+    records = {c: SubmapRecord(id=c, source="s", run=scans[c].run, timestamp=n, x=float(pos[c][0]), y=float(pos[c][1]),
+                               z=float(pos[c][2]), qw=None, qx=None, qy=None, qz=None, yaw=None)
+               for n, c in enumerate(cands)}
+    verdict = rescore(verified, records, DEFAULT_CALIBRATION)
+    assert verdict.best.id == rr.found[q][0] == near
+    assert rr.top1_confidence[q] == pytest.approx(verdict.confidence, abs=1e-9)
+    assert np.isnan(rr.top1_confidence[0])  # no candidates, no answer
+
+
 def test_reranking_by_registration_reorders_only_the_top_k_and_puts_a_revisit_first(toy):
     """A list whose true match sits at rank 3 behind two far-away scans: registration puts it
     first; the ranks beyond k keep their order; a bad k is refused."""
