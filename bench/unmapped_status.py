@@ -1,16 +1,20 @@
-"""How often an uncalibrated map's verified answer claims a place the map does not have.
+"""How often an uncalibrated map's verified answer claims a place: the one it lacks, and the one it has.
 
-A map that was never calibrated (``rpr-index calibrate``) judges its answer's status on the
-default bar: ``matched`` or ``ambiguous`` from 15 inliers of the candidate that comes first
-(``index.verification.DEFAULT_CALIBRATION``), ``unknown`` below. On a revisit source, each scan
-with candidates but none within ``--unmapped-m`` metres is a query of a place the map lacks;
-this registers its descriptor top 10 (25 for a Livox, 25 more where the first leave it unknown:
-the service's defaults) as the revisit protocol's re-ranking does and counts the queries whose
-first candidate clears the bar, under each candidate order:
+A map that was never calibrated (``rpr-index calibrate``) orders its candidates by agreeing
+support and judges the first: ``matched`` or ``ambiguous`` when its confidence clears the
+threshold, ``unknown`` below. Two such judges are compared on the same queries:
 
-- ``own``: each candidate's support (inliers x fitness) alone, the order before agreement;
-- ``agreeing``: support summed over the candidates that place the query alike
-  (:func:`registration.agreeing_support`), what an uncalibrated map answers with.
+- ``legacy``: 15 inliers of that candidate (``index.verification.LEGACY_DEFAULT_CALIBRATION``,
+  the default before the shipped model);
+- ``shipped``: the confidence model fitted on a training town's maps of four sensors
+  (``index/default_calibration.json``, ``python -m training.default_calibration``).
+
+On a revisit source, each scan with candidates but none within ``--unmapped-m`` metres is a
+query of a place the map lacks, and each with a candidate within 5 m one of a place it has.
+Each registers its descriptor top 10 (25 for a Livox, 25 more where the first leave it
+unknown: the service's defaults) as the revisit protocol's re-ranking does. The table counts,
+per judge, the unmapped queries it does not call ``unknown`` (wrong claims), and the mapped
+queries it claims with the right place first (within 5 m) and with a wrong one.
 
     rpr-data synth --size small --seed 11 --sensor hdl64e,vlp16,os1-128,livox --scan-spacing 2 \\
         --out /tmp/revisit/small11
@@ -32,14 +36,6 @@ from training import revisit  # noqa: E402
 from training.revisit_rerank import rerank_by_registration  # noqa: E402
 
 
-def bar_inliers() -> int:
-    """The fewest inliers the uncalibrated default does not call ``unknown``."""
-    from index.verification import DEFAULT_CALIBRATION, confidence_of
-
-    return next(n for n in range(1, 1000)
-                if confidence_of(n, 1.0, DEFAULT_CALIBRATION) >= DEFAULT_CALIBRATION["threshold"])
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="a revisit source (rpr-data synth output, ...)")
@@ -48,13 +44,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unmapped-m", type=float, default=25.0, help="no candidate within this many metres")
     args = p.parse_args(argv)
 
+    from index.verification import DEFAULT_CALIBRATION, LEGACY_DEFAULT_CALIBRATION
     from training.evaluate_cli import build_method
 
+    judges = {"legacy": LEGACY_DEFAULT_CALIBRATION, "shipped": DEFAULT_CALIBRATION}
     scans = revisit.thin(revisit.load_scans(args.data), args.max_scans)
     data = revisit.revisit_data(Path(args.data).name, scans)
+    truth = data.truths[5.0]
     pos = np.array([s.position for s in scans])
     method = build_method("rprnet", None)
-    bar = bar_inliers()
     rows = []
     for text in args.rotation or ["none", "so3"]:
         setting = RotationSetting.parse(text)
@@ -63,21 +61,26 @@ def main(argv: list[str] | None = None) -> int:
         found, _ = revisit.search_candidates(method, desc, valid, data.candidates)
         unmapped = np.array([valid[i] and len(c) > 0 and np.linalg.norm(pos[c] - pos[i], axis=1).min() > args.unmapped_m
                              for i, c in enumerate(data.candidates)])
-        found = [f if unmapped[i] else np.zeros(0, np.int64) for i, f in enumerate(found)]
+        mapped = truth.has_revisit & valid
+        found = [f if unmapped[i] or mapped[i] else np.zeros(0, np.int64) for i, f in enumerate(found)]
         pools = [c[valid[c]] for c in data.candidates]
-        for name, agreeing in (("own", False), ("agreeing", True)):
+        for name, cal in judges.items():
             rr = rerank_by_registration(scans, setting, found, 10, pools=pools, more_k=25, per_sensor_k=True,
-                                        agreeing=agreeing)
-            claimed = rr.top1_inliers[unmapped] >= bar
-            rows.append((setting.label, name, int(unmapped.sum()), int(claimed.sum())))
+                                        calibration=cal)
+            claimed = np.nan_to_num(rr.top1_confidence, nan=0.0) >= cal["threshold"]
+            right = np.array([bool(len(rr.found_near[i])) and bool(np.isin(rr.found_near[i][0], truth.true[i]))
+                              for i in range(len(scans))])
+            rows.append((setting.label, name, int(unmapped.sum()), int((claimed & unmapped).sum()),
+                         int(mapped.sum()), int((claimed & mapped & right).sum()), int((claimed & mapped & ~right).sum())))
             print(f"\r{setting.label} {name} done", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
-    print(f"# Places the map lacks: {data.name} (no candidate within {args.unmapped_m:g} m), uncalibrated bar "
-          f"{bar} inliers\n")
-    print("| rotation | order | queries | not `unknown` | share |")
-    print("|---|---|---|---|---|")
-    for label, name, n, claimed in rows:
-        print(f"| {label} | {name} | {n} | {claimed} | {100 * claimed / max(n, 1):.1f}% |")
+    print(f"# What an uncalibrated map claims: {data.name} (unmapped: no candidate within {args.unmapped_m:g} m; "
+          "mapped: one within 5 m)\n")
+    print("| rotation | judge | unmapped | claimed (wrong) | mapped | claimed, right first | claimed, wrong first |")
+    print("|---|---|---|---|---|---|---|")
+    for label, name, n_u, wrong, n_m, ok, bad in rows:
+        print(f"| {label} | {name} | {n_u} | {wrong} ({100 * wrong / max(n_u, 1):.1f}%) | {n_m} | "
+              f"{ok} ({100 * ok / max(n_m, 1):.1f}%) | {bad} ({100 * bad / max(n_m, 1):.1f}%) |")
     return 0
 
 

@@ -244,10 +244,9 @@ def _build(args) -> int:
     print(f"encoded {s['encoded']} (resumed {s['resumed']}) at {s['submaps_per_s']} submaps/s, "
           f"encoder busy {s['encoder_busy']}, total {s['total_s']} s")
     _print_too_sparse(s)
-    # the uncalibrated bar (15 inliers) answers a place the map lacks with `matched` or
-    # `ambiguous` for a quarter to two fifths of raw scans (CHANGELOG, issue 11); the fit does not
-    print(f"confidence: the uncalibrated default; `rpr-index calibrate {s['index_dir']}` fits it to this map "
-          "before anyone acts on `matched`")
+    # the shipped default was fitted on simulated towns, not on this map's sensor and streets
+    print(f"confidence: the shipped default (index/default_calibration.json, fitted on simulated towns); "
+          f"`rpr-index calibrate {s['index_dir']}` fits it to this map")
     return 0
 
 

@@ -112,8 +112,8 @@ SENSORS: dict[str, SensorPrep] = {
     # 32 of 53 on seed 12 (its misses see nothing in common), 155 -> 164 of 211 real Livox Avia
     # keyframes (../shared/data/real; see the CHANGELOG, issue 11).
     # Verify 25 candidates, not 10: a narrow cone's right scan often ranks 11-25 in the search
-    # while a wrong top-10 candidate clears the uncalibrated inlier bar, so the deeper pass of
-    # verify_more_k never runs. Measured (eval/revisit-verify25, --rerank 25 against 10): real
+    # while a wrong top-10 candidate cleared the uncalibrated inlier bar of the time, so the
+    # deeper pass of verify_more_k never ran. Measured (eval/revisit-verify25, --rerank 25 against 10): real
     # Livox Avia + pose R@1 98.1 -> 99.5 unrotated, localised 87.2 -> 89.6; seed-11 Livox 84.4 ->
     # 85.9; 1.9x the verification time of a Livox query.
     "livox": SensorPrep("Livox-like: non-repetitive rosette, 70 deg cone looking forward", min_range=1.0,

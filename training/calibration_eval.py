@@ -60,6 +60,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--more-k", type=int, default=0,
                    help="where the top k leave a query unknown, also verify the search's candidates up to this rank "
                         "(at most 25; default 0: off; the service's verify_more_k)")
+    p.add_argument("--sensor", default="hdl64e",
+                   help="the sensor profile whose scans make the map and the queries (default hdl64e)")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="do not run rpr-index calibrate: the map answers as one nobody calibrated does")
+    p.add_argument("--judge", action="append", default=[], metavar="NAME=FILE",
+                   help="also judge every query's registrations under the calibration in FILE (a manifest's "
+                        "'calibration' or index/default_calibration.json); 'legacy' alone is the uncalibrated "
+                        "default before the shipped model (15 inliers). Repeatable")
     p.add_argument("--progress", action="store_true", help="progress bars")
     p.add_argument("--pool", type=Path, nargs="+", default=None, metavar="FOLDER",
                    help="instead of running: pool the calibration.json of earlier runs' --out folders (towns of "
@@ -89,7 +97,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.data}: no simulated dataset there; make it with `rpr-data synth --size small --seed "
                 f"{SYNTH_SEED} --kind classic --sensor hdl64e --scan-spacing {SYNTH_SPACING_M} --runs {SYNTH_RUNS} "
                 f"--out {args.data}`")
-        scans = [s for s in revisit.load_scans(args.data) if s.profile == "hdl64e"]
+        judge = _judged(args.judge)
+        scans = [s for s in revisit.load_scans(args.data) if s.profile == args.sensor]
+        if not scans:
+            from datasets.errors import DatasetError
+
+            raise DatasetError(f"{args.data}: no scans of sensor profile {args.sensor!r}")
         runs = sorted({s.run for s in scans})
         map_runs = args.map_runs.split(",") if args.map_runs else runs[: max(1, len(runs) // 2)]
         t0 = time.perf_counter()
@@ -98,11 +111,11 @@ def main(argv: list[str] | None = None) -> int:
             regions=(read_dataset_json(args.data) or {}).get("test_regions", []), map_runs=map_runs, k=args.k, radius=5.0,
             balanced_queries=args.queries, calibration_queries=args.calibration_queries,
             calibration_methods=("inliers", "logistic"), work_dir=args.work, progress=args.progress,
-            index_dir=args.index, more_k=args.more_k)
+            index_dir=args.index, more_k=args.more_k, calibrate_map=not args.uncalibrated, judge_under=judge)
     except RprError as exc:
         print(f"calibration_eval: error [{exc.code}]: {exc}", file=sys.stderr)
         return exit_code(exc)
-    res.update(source=str(args.data), profile="hdl64e", seconds=round(time.perf_counter() - t0, 1),
+    res.update(source=str(args.data), profile=args.sensor, seconds=round(time.perf_counter() - t0, 1),
                command=" ".join(["python -m training.calibration_eval", *(argv if argv is not None else sys.argv[1:])]))
     out = {"datasets": {f"{args.data.name} (map {','.join(map_runs)})": res}}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -111,6 +124,30 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "calibration.md").write_text(text)
     print(text)
     return 0
+
+
+def _judged(specs: list[str]) -> dict[str, dict]:
+    """``--judge`` values as named calibrations (ConfigError where a file is missing or not one)."""
+    from index.verification import LEGACY_DEFAULT_CALIBRATION
+    from model.errors import ConfigError
+
+    out: dict[str, dict] = {}
+    for spec in specs:
+        if spec == "legacy":
+            out["legacy"] = dict(LEGACY_DEFAULT_CALIBRATION)
+            continue
+        name, sep, file = spec.partition("=")
+        if not sep or not name or not file:
+            raise ConfigError(f"--judge takes NAME=FILE or 'legacy', got {spec!r}")
+        try:
+            cal = json.loads(Path(file).read_text())
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"--judge {name}: cannot read a calibration from {file}: {e}") from None
+        cal = cal.get("calibration", cal) if isinstance(cal, dict) else cal
+        if not isinstance(cal, dict) or "threshold" not in cal:
+            raise ConfigError(f"--judge {name}: {file} holds no calibration (no 'threshold')")
+        out[name] = cal
+    return out
 
 
 def _pool(folders: list[Path], out: Path, setting: str) -> int:

@@ -320,8 +320,8 @@ def parser() -> argparse.ArgumentParser:
                    help="also rows '<model>+reg': each query's top K re-ordered by registration onto the "
                         "query, as the service's verify=true does (default 0: off; 10 is the service's k)")
     r.add_argument("--rerank-more", type=int, default=0, metavar="K2",
-                   help="with --rerank K, where a query's top K leave it unknown (uncalibrated default: fewer "
-                        "than 15 inliers), also register its candidates up to rank K2, as the service's "
+                   help="with --rerank K, where a query's top K leave it unknown (under the uncalibrated "
+                        "default, index/default_calibration.json), also register its candidates up to rank K2, as the service's "
                         "verify_more_k (default 0: off)")
     r.add_argument("--rerank-per-sensor", action="store_true",
                    help="with --rerank K, a query of a known sensor profile registers that profile's number of "

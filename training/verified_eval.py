@@ -207,7 +207,8 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                       calibration_queries: int = 100, seed: int = 0, work_dir: str | Path | None = None,
                       progress: bool = False, balanced_queries: int | None = None,
                       calibration_methods: Sequence[str] = ("logistic",),
-                      index_dir: str | Path | None = None, more_k: int = 0) -> dict:
+                      index_dir: str | Path | None = None, more_k: int = 0,
+                      judge_under: dict[str, dict] | None = None) -> dict:
     """Build a map from part of ``scans``, verify the others' top-``k``, and score (see module doc).
 
     Args:
@@ -230,6 +231,8 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
         more_k: where the top ``k`` leave a query ``unknown``, the search's candidates up to this
             rank are registered too (:func:`index.verification.verify`'s ``more_ids``; at most
             25, the search depth; 0: off).
+        judge_under: more calibrations, by name, each query's registrations are judged under
+            (as ``calibration_methods``' fits are; e.g. the uncalibrated default before and now).
 
     Returns:
         ``{"split", "calibration", "settings": {label: figures}, "queries": {label: [records]},
@@ -292,7 +295,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
             cal = mi.manifest.get("calibration")
             records = mi.records()
             rec_by_id = {r.id: r for r in records}
-            judged_under = {m: c.get("calibration") for m, c in fitted.items()}
+            judged_under = {**{m: c.get("calibration") for m, c in fitted.items()}, **(judge_under or {})}
             by_path = {str(Path(s.path).resolve()): i for i, s in zip(map_idx, map_scans, strict=True)}
             scan_of_id = {r.id: by_path[r.source] for r in records}
             ids = kinds.stored_ids(mi.faiss_index)
@@ -376,7 +379,7 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
                          setting.label, s["recall_at_1_before"], s["recall_at_1_after"], s["recall_at_25_before"],
                          s["pose_error"], s["matched_precision"], s["unmapped_unknown"], s["verify_ms_p50"])
     by_calibration = {}
-    for method, c in fitted.items():
+    for method, c in {**fitted, **{n: {"calibration": c} for n, c in (judge_under or {}).items()}}.items():
         if not c.get("calibration"):
             continue
         by_calibration[method] = {
@@ -486,7 +489,7 @@ def markdown(results: dict) -> str:
 
 def _calibration_text(cal: dict) -> str:
     if not cal.get("calibrated"):
-        return " (default logistic of the inlier count)"
+        return " (uncalibrated: the shipped default model, index/default_calibration.json)"
     if cal.get("model") == "logistic":
         return f" (threshold {cal['threshold']:.3f} on a logistic of {', '.join(cal['features'])})"
     return f" (threshold {cal.get('threshold'):.3f}, {cal.get('inlier_threshold')} inliers)"
