@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.rotation import RotationSetting  # noqa: E402
+from registration import pose_error  # noqa: E402
 from training import revisit, revisit_rerank  # noqa: E402
 
 SEARCH_DEPTH = 100  # descriptor ranks looked at; deeper counts as "> 100"
@@ -119,16 +119,16 @@ def main(argv: list[str] | None = None) -> int:
         overlap = np.array([len(q & vox(int(c))) / max(1, len(q)) for c in pool])
         best = pool[np.argsort(-overlap, kind="stable")[:args.top]]
         true_overlap = max(len(q & vox(int(c))) / max(1, len(q)) for c in truth.true[i])
-        cfg = replace(revisit_rerank.registration_config_for(scans[i].profile), fine_order="support")
+        cfg = revisit_rerank.uncalibrated_config_for(scans[i].profile)
         results = verify_candidates(reg_cloud(i, cfg), [reg_cloud(int(c), cfg) for c in best], cfg)
-        errors = [revisit_rerank._pose_error(scans[int(c)].pose @ r.transform, scans[i].pose)
+        errors = [pose_error(scans[int(c)].pose @ r.transform, scans[i].pose)
                   for c, r in zip(best, results, strict=True)]
         row = {}
         if args.accumulate > 0:
             match = min(truth.true[i], key=lambda c: float(np.linalg.norm(scans[c].position - scans[i].position)))
             result = verify_candidates(reg_cloud(i, cfg), [prepare(accumulated(scans[match], everything,
                                                                                 args.accumulate), cfg)], cfg)[0]
-            m, d = revisit_rerank._pose_error(scans[match].pose @ result.transform, scans[i].pose)
+            m, d = pose_error(scans[match].pose @ result.transform, scans[i].pose)
             row["accumulated"] = m <= revisit_rerank.LOCALISED_M and d <= revisit_rerank.LOCALISED_DEG
         per_profile.setdefault(scans[i].profile, []).append({**row,
             "overlap": float(overlap.max()), "true_overlap": true_overlap,

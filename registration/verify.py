@@ -170,6 +170,14 @@ def agreeing_support(inliers: Sequence[float], fitness: Sequence[float], poses: 
     return _grouped(inliers, fitness, poses, agree_m, agree_deg)[2]
 
 
+def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two 4x4 poses: the translation and the rotation angle of
+    ``truth^-1 estimate``."""
+    delta = np.linalg.inv(truth) @ estimate
+    cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.arccos(cos)))
+
+
 def pose_agreement(poses: Sequence[np.ndarray | None], agree_m: float, agree_deg: float) -> np.ndarray:
     """(n, n) bool: poses i and j (4x4) within ``agree_m`` metres and ``agree_deg`` degrees of each
     other; each agrees with itself, a None pose with nothing else. Also the calibrated model's

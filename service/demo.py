@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from registration import pose_error
+
 TRUE_MATCH_M = 5.0  # a scan-to-scan answer is right within 5 m (issue 11's revisit protocol)
 SCAN_SPACING_M = 2.0  # metres between the simulated raw scans of every run
 QUERY_COUNT = 20
@@ -209,12 +211,6 @@ def raw_scan_queries(dataset: Path, run: str, limit: int, mapped: np.ndarray | N
     return [Query(str(p.timestamp), p.path, p.matrix) for p in poses]
 
 
-def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    d = np.linalg.inv(truth) @ estimate
-    angle = math.degrees(math.acos(float(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
-    return float(np.linalg.norm(d[:3, 3])), angle
-
-
 def direction(query_yaw: float, yaws: list[float | None]) -> str:
     """How the map saw a place, from the headings of its entries within ``TRUE_MATCH_M``:
     "same" (one within ``SAME_DEG`` of the query's), "opposite" (all beyond ``OPPOSITE_DEG``: the
@@ -263,7 +259,7 @@ def run_queries(url: str, queries: list[Query], index_dir: Path) -> list[dict]:
             desc_rank = next((n + 1 for n, i in enumerate(by_descriptor) if dists[i] <= TRUE_MATCH_M), None)
             gaps = np.hypot(pos[:, 0] - q.east, pos[:, 1] - q.north)
             nearest = stored[int(np.argmin(gaps))]
-            pose_err = (_pose_error(np.asarray(answer["pose"]["matrix"]), q.pose)
+            pose_err = (pose_error(np.asarray(answer["pose"]["matrix"]), q.pose)
                         if answer.get("pose") else None)
             rows.append({
                 "scan": q.label, "true": (q.east, q.north), "answer": (ans["x"], ans["y"]),

@@ -130,14 +130,15 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         if config is not None:
             return config
         p = scans[i].profile
-        if p not in by_profile:  # refined as an uncalibrated map refines: its first by support
-            by_profile[p] = replace(registration_config_for(p), fine_order="support")
+        if p not in by_profile:
+            by_profile[p] = uncalibrated_config_for(p)
         return by_profile[p]
     from index.confidence import Scored, candidate_features, confidence
     from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M
 
     cal = calibration or DEFAULT_CALIBRATION
     from model.sensors import names_a_sensor, verify_depth
+    from registration import pose_error as registration_pose_error
     from registration import support, support_order
 
     def k_of(i: int) -> int:
@@ -249,7 +250,7 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
             c = int(head[order[0]])
             # the transform takes the turned query into the turned candidate's frame
             est = map_frame(c) @ transforms[order[0]] @ rotation(i)
-            pose_error[i] = _pose_error(est, scans[i].pose)
+            pose_error[i] = registration_pose_error(est, scans[i].pose)
             if inliers[order[0]] >= trusted_inliers:
                 ranked = ranked[order_near_pose(positions[ranked], est[:3, 3])]
                 if pools is not None and len(pools[i]):
@@ -283,6 +284,12 @@ def registration_config_for(profile: str | None):
     return registration_config_for_sensor(profile)
 
 
+def uncalibrated_config_for(profile: str | None):
+    """:func:`registration_config_for` ``profile`` refined as an uncalibrated map refines: the
+    fine step on the first candidate by support (``fine_order="support"``)."""
+    return replace(registration_config_for(profile), fine_order="support")
+
+
 def _cloud_key(config) -> tuple:
     """What of ``config`` shapes a prepared cloud (index.registration_settings.CLOUD_FIELDS)."""
     from index.registration_settings import CLOUD_FIELDS
@@ -311,8 +318,3 @@ def order_near_pose(positions: np.ndarray, position: np.ndarray) -> np.ndarray:
     return np.argsort(d, kind="stable")
 
 
-def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(metres, degrees) between two 4x4 poses."""
-    delta = np.linalg.inv(truth) @ estimate
-    cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.arccos(cos)))

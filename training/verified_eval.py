@@ -47,6 +47,7 @@ import numpy as np
 
 from datasets.errors import DatasetError
 from model.rotation import RotationSetting
+from registration import pose_error
 from training.revisit import (
     OPPOSITE_DEG,
     Scan,
@@ -119,13 +120,6 @@ def write_map_folder(scans: Sequence[Scan], folder: Path) -> Path:
             w.writerow([str(Path(s.path).resolve()), *(f"{v:.6f}" for v in s.position),
                         *(f"{v:.9f}" for v in quaternion_from_matrix(s.pose[:3, :3])), int(round(s.time * 1e6)), s.run])
     return folder
-
-
-def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(metres, degrees) between two 4x4 poses."""
-    d = np.linalg.inv(truth) @ estimate
-    angle = math.degrees(math.acos(float(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
-    return float(np.linalg.norm(d[:3, 3])), angle
 
 
 def _pct(values: Sequence[float], q: float) -> float | None:

@@ -418,3 +418,24 @@ def test_pose_agreement_equals_the_pairwise_reference():
         assert np.array_equal(pose_agreement(poses, 1.0, 5.0), want)
         seen |= set(want[~np.eye(len(poses), dtype=bool)].tolist())
     assert seen == {True, False}  # the poses met both sides of the tolerances
+
+
+def test_pose_error_is_the_translation_and_angle_between_two_poses():
+    """A pose 3-4-0 m and 30 deg about z from the truth, both placed anywhere: 5 m and 30 deg;
+    a pose 180 deg about x from the truth: 180 deg (the arccos clipped, not NaN)."""
+    from registration import pose_error
+
+    rng = np.random.default_rng(3)
+    a = np.radians(30.0)
+    delta = np.eye(4)
+    delta[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    delta[:3, 3] = (3.0, 4.0, 0.0)
+    for _ in range(5):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        truth = np.eye(4)
+        truth[:3, :3] = q * np.sign(np.linalg.det(q))
+        truth[:3, 3] = rng.normal(size=3) * 100
+        metres, degrees = pose_error(truth @ delta, truth)
+        assert metres == pytest.approx(5.0) and degrees == pytest.approx(30.0)
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    assert pose_error(flip, np.eye(4)) == pytest.approx((0.0, 180.0))
