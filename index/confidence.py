@@ -17,7 +17,13 @@ simulated and real revisits, is a handful of facts registration already gives
   :data:`AGREE_M` and :data:`AGREE_DEG`): neighbouring entries of a right place agree;
 - ``offset_m``: the registered distance from the entry to the query (capped at
   :data:`OFFSET_CAP_M`): a correct registration of a scan 30 m from the nearest entry is a
-  right pose but not "this place is in the map".
+  right pose but not "this place is in the map";
+- ``rival``: as ``runner_up``, but the rival is the best candidate that puts the *query*
+  elsewhere (its pose disagrees by more than the uncalibrated order's 2 m / 10 deg,
+  :data:`registration.verify.AGREE_M`), wherever its entry lies: an entry 12 m along the street
+  that registers the query at the same pose confirms the answer, while ``runner_up`` counts it
+  a rival (measured: the right answers an uncalibrated map left ``unknown`` had ``runner_up``
+  near 0). Candidates without a pose fall back on ``runner_up``'s rule.
 
 ``rpr-index calibrate`` fits the weights (:func:`fit_logistic_model`) on the map's own revisits
 and stores ``{"model": "logistic", "features", "mean", "scale", "weights", "bias",
@@ -35,8 +41,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from registration import pose_agreement
+from registration.verify import AGREE_DEG as RIVAL_AGREE_DEG  # the uncalibrated order's tolerances
+from registration.verify import AGREE_M as RIVAL_AGREE_M
 
-FEATURES: tuple[str, ...] = ("log_inliers", "inlier_ratio", "fitness", "rmse", "runner_up", "support", "offset_m")
+FEATURES: tuple[str, ...] = ("log_inliers", "inlier_ratio", "fitness", "rmse", "runner_up", "support", "offset_m",
+                             "rival")
 AMBIGUOUS_DISTANCE_M = 10.0  # two candidates farther apart than this are different places
 AGREE_M = 1.0  # two candidates' poses of the query closer than this (and AGREE_DEG) agree
 AGREE_DEG = 5.0
@@ -75,14 +84,20 @@ def candidate_features(candidates: Sequence[Scored]) -> np.ndarray:
     log_inl = np.log1p(np.array([max(c.inliers, 0) for c in candidates], np.float64))
     apart = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2) > AMBIGUOUS_DISTANCE_M
     agree = pose_agreement([c.pose for c in candidates], AGREE_M, AGREE_DEG)
+    has_pose = np.array([c.pose is not None for c in candidates], bool)
+    # elsewhere: both have poses and they disagree; else (no pose) the entries lie apart
+    elsewhere = np.where(np.outer(has_pose, has_pose),
+                         ~pose_agreement([c.pose for c in candidates], RIVAL_AGREE_M, RIVAL_AGREE_DEG), apart)
     for i, c in enumerate(candidates):
         others = log_inl[apart[i]]
         runner = float(others.max()) if len(others) else 0.0
+        rivals = log_inl[elsewhere[i]]
+        rival = float(rivals.max()) if len(rivals) else 0.0
         support = int(agree[i].sum()) - 1 if c.pose is not None else 0  # the others that agree
         rmse = c.rmse if math.isfinite(c.rmse) else RMSE_CAP_M
         offset = c.offset_m if math.isfinite(c.offset_m) else 0.0
         out[i] = (log_inl[i], c.inliers / max(c.correspondences, 1), c.fitness, min(rmse, RMSE_CAP_M),
-                  runner - log_inl[i], float(support), min(offset, OFFSET_CAP_M))
+                  runner - log_inl[i], float(support), min(offset, OFFSET_CAP_M), rival - log_inl[i])
     return out
 
 

@@ -51,14 +51,15 @@ def _trials(n: int, seed: int, k: int = 10) -> list[dict]:
             x[i, F["support"]] = rng.poisson(0.2)
             x[i, F["offset_m"]] = rng.uniform(0, 40)
         if mapped:
-            x[0] = (rng.normal(3.6, 0.5), abs(rng.normal(0.3, 0.08)), rng.uniform(0.4, 0.9), rng.uniform(0.2, 0.45),
-                    rng.normal(-1.8, 0.5), rng.poisson(2.5), rng.uniform(0, 5))
+            x[0, :F["rival"]] = (rng.normal(3.6, 0.5), abs(rng.normal(0.3, 0.08)), rng.uniform(0.4, 0.9),
+                                 rng.uniform(0.2, 0.45), rng.normal(-1.8, 0.5), rng.poisson(2.5), rng.uniform(0, 5))
             right[0] = True
         elif rng.random() < 0.5:  # a repeated facade: inliers of a right answer, nothing else of one
             x[0, F["log_inliers"]] = rng.normal(3.6, 0.5)
             x[0, F["inlier_ratio"]] = abs(rng.normal(0.1, 0.04))
             x[0, F["runner_up"]] = rng.normal(-0.3, 0.3)
             x[0, F["offset_m"]] = rng.uniform(8, 40)
+        x[:, F["rival"]] = x[:, F["runner_up"]]  # no candidate here places the query alike from afar
         order = rng.permutation(k)
         x, right = x[order], right[order]
         trials.append({"query": q, "kind": "revisit" if mapped else "held_out", "features": x, "right": right,
@@ -117,7 +118,7 @@ def test_the_threshold_is_chosen_out_of_fold():
     oof = out_of_fold(x, y, np.arange(60), l2=1e-3)
     own = confidence(x, fit_logistic_model(x, y, l2=1e-3))
     auc = lambda s: (s[y][:, None] > s[~y][None, :]).mean()  # noqa: E731
-    assert auc(own) > 0.65 and abs(auc(oof) - 0.5) < 0.2
+    assert auc(own) > auc(oof) + 0.15 and abs(auc(oof) - 0.5) < 0.2, (auc(own), auc(oof))
 
 
 def test_candidate_features_follow_their_definitions():
@@ -137,6 +138,26 @@ def test_candidate_features_follow_their_definitions():
     assert x[2, F["runner_up"]] == pytest.approx(math.log(64) - math.log(8))
     assert x[2, F["rmse"]] == 2.0 and x[2, F["offset_m"]] == 50.0  # capped
     assert candidate_features([]).shape == (0, len(FEATURES))
+    # rival: the best candidate placing the query elsewhere, wherever its entry lies. An entry 30 m
+    # on that puts the query at the first one's pose (1.5 m, within 2 m) is no rival of it, though
+    # runner_up counts it; the pose 40 m off is everyone's rival; without poses, runner_up's rule
+    along = Scored(40, 150, 0.5, 0.4, 30.0, (30, 0, 0), near @ _x(1.2))
+    x = candidate_features([c[0], along, c[2]])
+    assert x[0, F["runner_up"]] == pytest.approx(math.log(41) - math.log(64))
+    assert x[0, F["rival"]] == pytest.approx(math.log(8) - math.log(64))
+    assert x[1, F["rival"]] == pytest.approx(math.log(8) - math.log(41))
+    assert x[2, F["rival"]] == pytest.approx(math.log(64) - math.log(8))
+    no_pose = [Scored(s.inliers, s.correspondences, s.fitness, s.rmse, s.offset_m, s.position, None)
+               for s in (c[0], along, c[2])]
+    x = candidate_features(no_pose)
+    np.testing.assert_array_equal(x[:, F["rival"]], x[:, F["runner_up"]])
+
+
+def _x(metres):
+    """4x4: a shift along x."""
+    m = np.eye(4)
+    m[0, 3] = metres
+    return m
 
 
 def test_an_old_calibration_means_what_it_meant():
