@@ -43,11 +43,12 @@ from index.verification import (
     record_pose,
     threshold_for_precision,
 )
-from registration import RegCloud, verify_candidates
+from registration import RegCloud, pose_error, verify_candidates
 
 log = logging.getLogger(__name__)
 
-UNMAPPED_RADIUS_M = 25.0  # a query with no entry this close is from a place the map lacks
+UNMAPPED_RADIUS_M = 25.0
+POSE_RIGHT_M, POSE_RIGHT_DEG = 1.0, 5.0  # a trial's registered pose this close to the truth is right  # a query with no entry this close is from a place the map lacks
 METHODS = ("logistic", "inliers")
 
 
@@ -176,12 +177,14 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
       ``unmapped_radius_m`` of it is left out, so every answer is wrong. These are the
       "unmapped" queries a deployed map gets, made from the map itself.
 
-    ``query_cloud``: where given, ``query_cloud(record) -> RegCloud | None`` is the sampled
-    entry's registration cloud as a query (None: the entry is not tried), e.g. its raw scan turned
-    by a random rotation (``training.default_calibration``); default: the entry's stored cloud.
+    ``query_cloud``: where given, ``query_cloud(record) -> (RegCloud, turn) | None`` is the
+    sampled entry's registration cloud as a query and the 4x4 rotation its points were turned by
+    (None: the entry is not tried), e.g. its raw scan under a random rotation
+    (``training.default_calibration``); default: the entry's stored cloud, unturned.
 
     Returns one dict per trial: ``query`` (id), ``kind``, ``features`` (n, len(FEATURES)),
-    ``right`` (n,) candidate within ``radius_m``, ``inliers``, ``fitness`` (n,), ``mapped``.
+    ``right`` (n,) candidate within ``radius_m``, ``pose_right`` (n,) the query's pose through
+    the candidate within 1 m and 5 deg of its true pose, ``inliers``, ``fitness`` (n,), ``mapped``.
     """
     if not mi.has_clouds:
         raise IndexError_(f"{mi.index_dir}: stores no registration clouds (built before verification "
@@ -211,9 +214,12 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
         own = mi.cloud(q.id)
         if own is None:
             continue
-        query = RegCloud.from_compact(own.arrays) if query_cloud is None else query_cloud(q)
-        if query is None:
+        turned = (RegCloud.from_compact(own.arrays), np.eye(4)) if query_cloud is None else query_cloud(q)
+        if turned is None:
             continue
+        query, turn = turned
+        q_pose = record_pose(q)
+        truth = None if q_pose is None else q_pose @ np.linalg.inv(turn)  # the turned query's true pose
         row = row_of[q.id]
         sims = vectors @ vectors[row]
         dist = np.linalg.norm(row_pos - row_pos[row], axis=1)
@@ -239,10 +245,18 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
             trials.append({
                 "query": q.id, "kind": kind, "features": candidate_features(scored),
                 "right": np.array([dist[row_of[cid]] <= radius_m for cid, _ in stored], bool),
+                # the query's registered pose within POSE_RIGHT_M / POSE_RIGHT_DEG of its true one
+                "pose_right": np.array([s.pose is not None and truth is not None and _pose_within(s.pose, truth)
+                                        for s in scored], bool),
                 "inliers": np.array([s.inliers for s in scored], np.int64),
                 "fitness": np.array([s.fitness for s in scored], np.float64),
                 "mapped": bool(kind == "revisit" and (keep & (dist <= radius_m)).any())})
     return trials
+
+
+def _pose_within(pose: np.ndarray, truth: np.ndarray) -> bool:
+    metres, degrees = pose_error(pose, truth)
+    return metres <= POSE_RIGHT_M and degrees <= POSE_RIGHT_DEG
 
 
 def best_of(conf: np.ndarray, inliers: np.ndarray) -> int:

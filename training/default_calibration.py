@@ -43,7 +43,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SENSORS = ("hdl64e", "vlp16", "os1-128", "livox")
 DEFAULT_ROTATIONS = ("none", "so3")  # registration's inliers fall under SO(3) (an axis-aligned voxel grid)
-QUERY_ID_STRIDE = 1_000_000  # trials of different maps get distinct query ids (their folds stay apart)
+QUERY_ID_STRIDE = 1_000_000
+LABELS = ("pose", "place")  # trials of different maps get distinct query ids (their folds stay apart)
 
 
 def sensor_trials(scans, profile: str, work: Path, *, queries: int, seed: int, progress: bool,
@@ -75,8 +76,10 @@ def sensor_trials(scans, profile: str, work: Path, *, queries: int, seed: int, p
 
             def turned(record, setting=setting):
                 scan = by_path[record.source]
+                turn = np.eye(4)
+                turn[:3, :3] = rotation_of(setting, scan.key, seed)
                 try:
-                    return prepare(rotated_scan(scan.read(), rotation_of(setting, scan.key, seed)), cfg)
+                    return prepare(rotated_scan(scan.read(), turn[:3, :3]), cfg), turn
                 except RegistrationInputError:
                     return None
 
@@ -85,6 +88,20 @@ def sensor_trials(scans, profile: str, work: Path, *, queries: int, seed: int, p
                                   query_cloud=None if setting.kind == "none" else turned)
             out += [{**t, "rotation": setting.label} for t in trials]
     return out
+
+
+def labelled(trials: list[dict], label: str) -> list[dict]:
+    """``trials`` with ``right`` as ``label`` says (:data:`LABELS`).
+
+    ``place`` (``rpr-index calibrate``'s): the candidate's entry lies within 5 m of the query. A
+    neighbour 7 m on that registers the query exactly is then wrong, and the fit learns to
+    distrust the registered offset itself: the demo's queries, 3-5 m from the lane the map
+    drove the other way, came out ``unknown`` with right poses (12 of 20). ``pose``: the query's
+    pose through the candidate lies within 1 m and 5 deg of its true pose, what a robot acts on.
+    """
+    if label not in LABELS:
+        raise ValueError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
+    return trials if label == "place" else [{**t, "right": t["pose_right"]} for t in trials]
 
 
 def summarise_answers(trials: list[dict], calibration: dict) -> dict:
@@ -116,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rotations", default=",".join(DEFAULT_ROTATIONS),
                    help="query rotations tried, comma-separated (none: the stored clouds; so3, yaw:DEG: the raw "
                         "scans turned; default none,so3)")
+    p.add_argument("--label", choices=LABELS, default="pose",
+                   help="what makes a candidate right: 'pose', the query's registered pose within 1 m and 5 deg "
+                        "of the truth (default); 'place', its entry within 5 m of the query (rpr-index calibrate's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", type=Path, default=None, help="where the maps are built (default: a temporary folder)")
     p.add_argument("--trials", type=Path, default=None,
@@ -149,12 +169,13 @@ def main(argv: list[str] | None = None) -> int:
                     trials.append({**t, "query": n * QUERY_ID_STRIDE + int(t["query"]), "profile": profile})
         if args.trials is not None:
             save_trials(args.trials, trials)
+    trials = labelled(trials, args.label)
     calibration, summary = fit_calibration(trials, args.target, seed=args.seed)
     meta = read_dataset_json(args.data) or {}
     calibration.update(
         calibrated=False, default=True,
         fitted_on={"data": args.data.name, "seed": (meta.get("config") or {}).get("seed", meta.get("seed")),
-                   "profiles": profiles, "queries_per_profile": args.queries,
+                   "profiles": profiles, "queries_per_profile": args.queries, "label": args.label,
                    "rotations": sorted({t.get("rotation", "none") for t in trials})},
         out_of_fold=summary,
         per_profile={pr: {rot: summarise_answers([t for t in trials if t["profile"] == pr and t["rotation"] == rot],
@@ -171,6 +192,7 @@ def save_trials(path: Path, trials: list[dict]) -> None:
     """The trials as one .npz (candidates stacked, with each trial's length)."""
     np.savez_compressed(
         path, features=np.vstack([t["features"] for t in trials]), right=np.concatenate([t["right"] for t in trials]),
+        pose_right=np.concatenate([t["pose_right"] for t in trials]),
         inliers=np.concatenate([t["inliers"] for t in trials]), fitness=np.concatenate([t["fitness"] for t in trials]),
         lengths=np.array([len(t["right"]) for t in trials]), query=np.array([t["query"] for t in trials]),
         kind=np.array([t["kind"] for t in trials]), mapped=np.array([t["mapped"] for t in trials]),
@@ -184,7 +206,8 @@ def load_trials(path: Path) -> list[dict]:
     out = []
     for n, stop in enumerate(ends):
         s = slice(int(stop - z["lengths"][n]), int(stop))
-        out.append({"features": z["features"][s], "right": z["right"][s], "inliers": z["inliers"][s],
+        out.append({"features": z["features"][s], "right": z["right"][s], "pose_right": z["pose_right"][s],
+                    "inliers": z["inliers"][s],
                     "fitness": z["fitness"][s], "query": int(z["query"][n]), "kind": str(z["kind"][n]),
                     "mapped": bool(z["mapped"][n]), "profile": str(z["profile"][n]),
                     "rotation": str(z["rotation"][n]) if "rotation" in z else "none"})

@@ -253,3 +253,25 @@ def test_calibrate_refuses_an_unknown_method(livox_index):
 
     with pytest.raises(IndexError_, match="method"):
         calibrate(livox_index, method="forest", progress=False)
+
+
+def test_trials_say_whose_registered_pose_of_the_query_is_right(livox_index):
+    """Real Livox keyframes: some revisit candidates put the query within 1 m and 5 deg of its true
+    pose (``pose_right``). A query said to be turned by 90 deg whose points were not turned has
+    the same registrations but a true pose 90 deg away: none of them is right then."""
+    from index.calibrate import place_trials
+    from index.store import MapIndex
+    from registration import RegCloud
+
+    with MapIndex.open(livox_index, expected_spec=None) as mi:
+        plain = place_trials(mi, k=5, max_queries=12, gap=30, progress=False)
+        same = place_trials(mi, k=5, max_queries=12, gap=30, progress=False,
+                            query_cloud=lambda r: (RegCloud.from_compact(mi.cloud(r.id).arrays), np.eye(4)))
+        quarter = np.eye(4)
+        quarter[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+        lied = place_trials(mi, k=5, max_queries=12, gap=30, progress=False,
+                            query_cloud=lambda r: (RegCloud.from_compact(mi.cloud(r.id).arrays), quarter))
+    assert all(len(t["pose_right"]) == len(t["right"]) for t in plain)
+    assert sum(int(t["pose_right"].sum()) for t in plain if t["kind"] == "revisit") > 0
+    assert [t["pose_right"].tolist() for t in same] == [t["pose_right"].tolist() for t in plain]
+    assert not any(t["pose_right"].any() for t in lied)
