@@ -27,10 +27,12 @@ from registration import (
     RegistrationConfig,
     RegistrationInputError,
     limit_blas_threads,
+    pose_agreement,
     support_order,
     verify_candidates,
 )
 from registration import prepare as prepare_registration
+from registration.verify import AGREE_DEG, AGREE_M
 
 # Uncalibrated maps order their candidates by agreeing support (:func:`registration.support_order`)
 # and judge the first by the shipped model (:func:`shipped_default_calibration`). Calibrate a
@@ -418,19 +420,31 @@ def _one_blas_thread() -> None:
 def decide(verified: list[VerifiedCandidate], *, records_by_id: dict[int, SubmapRecord],
            threshold: float) -> tuple[str, float]:
     """``matched`` when the best candidate (the first) clears the threshold and no other confident
-    candidate places the query elsewhere; ``ambiguous`` when one does; ``unknown`` below the
-    threshold. The others need not be in order of confidence."""
+    candidate places the query elsewhere (:func:`places_elsewhere`); ``ambiguous`` when one does;
+    ``unknown`` below the threshold. The others need not be in order of confidence."""
     if not verified or verified[0].confidence < threshold:
         return "unknown", verified[0].confidence if verified else 0.0
     best = verified[0]
-    b = records_by_id.get(best.id)
     for other in verified[1:]:
-        if other.confidence < threshold:
-            continue
-        o = records_by_id.get(other.id)
-        if b is not None and o is not None and math.dist((b.x, b.y, b.z), (o.x, o.y, o.z)) > AMBIGUOUS_DISTANCE_M:
+        if other.confidence >= threshold and places_elsewhere(best, other, records_by_id):
             return "ambiguous", best.confidence
     return "matched", best.confidence
+
+
+def places_elsewhere(a: VerifiedCandidate, b: VerifiedCandidate, records_by_id: dict[int, SubmapRecord]) -> bool:
+    """Whether candidate ``b`` puts the query somewhere else than ``a`` does.
+
+    Where both give a metric pose, their poses of the query disagree by more than the agreeing
+    order's 2 m / 10 deg (:data:`registration.verify.AGREE_M`): an entry 12 m along the street
+    that registers the query at the same pose confirms ``a``'s answer (measured: on the held-out
+    towns about half the right poses the shipped default gave came back ``ambiguous`` when this
+    was judged on the entries' positions). Otherwise their entries lie farther apart than
+    :data:`index.confidence.AMBIGUOUS_DISTANCE_M`.
+    """
+    if a.pose is not None and b.pose is not None:
+        return not bool(pose_agreement([a.pose, b.pose], AGREE_M, AGREE_DEG)[0, 1])
+    ra, rb = records_by_id.get(a.id), records_by_id.get(b.id)
+    return ra is not None and rb is not None and math.dist((ra.x, ra.y, ra.z), (rb.x, rb.y, rb.z)) > AMBIGUOUS_DISTANCE_M
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, iterations: int = 50) -> tuple[float, float]:

@@ -308,15 +308,40 @@ def test_an_uncalibrated_map_ranks_by_inliers_times_fitness_a_calibrated_one_by_
 
 
 def test_ambiguity_is_found_behind_a_candidate_that_is_not_confident():
-    """The others need not come in order of confidence: a confident candidate 40 m away, listed
-    behind one that is not, still makes the answer ambiguous."""
+    """The others need not come in order of confidence: a confident candidate placing the query
+    40 m away, listed behind one that is not, still makes the answer ambiguous."""
     from index.verification import decide
 
     records = {0: _record(0, 0.0), 1: _record(1, 2.0), 2: _record(2, 40.0)}
     listed = [replace_conf(_candidate(0, 40, 0.0), 0.99), replace_conf(_candidate(1, 3, 0.0), 0.1),
-              replace_conf(_candidate(2, 30, 0.0), 0.95)]
+              replace_conf(_candidate(2, 30, 40.0), 0.95)]
     assert decide(listed, records_by_id=records, threshold=0.9) == ("ambiguous", 0.99)
     assert decide(listed[:2], records_by_id=records, threshold=0.9) == ("matched", 0.99)
+
+
+def test_confident_entries_apart_that_place_the_query_alike_are_not_ambiguous():
+    """Entries 30 m apart along a street both register the query confidently: at the same pose
+    (within 2 m / 10 deg) the answer is ``matched``; 3 m or 15 deg apart, ``ambiguous``. Without
+    metric poses the entries' positions decide, as before."""
+    from dataclasses import replace
+
+    from index.verification import decide
+    from model.rotation import yaw_matrix
+
+    records = {0: _record(0, 0.0), 1: _record(1, 30.0)}
+    first = replace_conf(_candidate(0, 40, 10.0), 0.99)
+    turned = np.eye(4)
+    turned[:3, :3] = yaw_matrix(np.radians(15.0))
+    turned[0, 3] = 10.0
+    for pose_x, pose, want in ((11.5, None, "matched"), (13.0, None, "ambiguous"), (10.0, turned, "ambiguous")):
+        other = replace_conf(_candidate(1, 35, pose_x), 0.95)
+        if pose is not None:
+            other = replace(other, pose=pose)
+        assert decide([first, other], records_by_id=records, threshold=0.9) == (want, 0.99), (pose_x, want)
+    no_pose = [replace(first, pose=None), replace(replace_conf(_candidate(1, 35, 10.0), 0.95), pose=None)]
+    assert decide(no_pose, records_by_id=records, threshold=0.9) == ("ambiguous", 0.99)
+    records[1] = _record(1, 8.0)
+    assert decide(no_pose, records_by_id=records, threshold=0.9) == ("matched", 0.99)
 
 
 def replace_conf(candidate, confidence):
