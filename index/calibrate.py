@@ -47,8 +47,8 @@ from registration import RegCloud, pose_error, verify_candidates
 
 log = logging.getLogger(__name__)
 
-UNMAPPED_RADIUS_M = 25.0
-POSE_RIGHT_M, POSE_RIGHT_DEG = 1.0, 5.0  # a trial's registered pose this close to the truth is right  # a query with no entry this close is from a place the map lacks
+UNMAPPED_RADIUS_M = 25.0  # a query with no entry this close is from a place the map lacks
+POSE_RIGHT_M, POSE_RIGHT_DEG = 1.0, 5.0  # a trial's registered pose this close to the truth is right
 METHODS = ("logistic", "inliers")
 
 

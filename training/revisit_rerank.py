@@ -135,11 +135,11 @@ def rerank_by_registration(scans: Sequence, setting, found: Sequence[np.ndarray]
         return by_profile[p]
     from index.confidence import Scored, candidate_features, confidence
     from index.verification import DEFAULT_CALIBRATION, NEAR_POSE_RADIUS_M
-
-    cal = calibration or DEFAULT_CALIBRATION
     from model.sensors import names_a_sensor, verify_depth
     from registration import pose_error as registration_pose_error
     from registration import support, support_order
+
+    cal = calibration or DEFAULT_CALIBRATION
 
     def k_of(i: int) -> int:
         """Candidates query ``i`` registers first."""
