@@ -5,9 +5,13 @@ The descriptor search proposes the top-k entries; each is registered against the
 The best candidate's transform composed with its stored pose is the query's pose in the map
 frame. The candidates are then answered nearest that pose first (:func:`nearest_first`): the
 best-registered entry is often a neighbour a few metres on (more overlap, or a denser scan),
-while the entry the robot stands at is the one it wants on top. A confidence in [0, 1] comes from a logistic fit of the score on the map's own revisits
-(:func:`calibrate`, stored in the manifest's ``calibration``); below the calibrated threshold
-the answer is ``unknown``, and two strong candidates at different places make it ``ambiguous``.
+while the entry the robot stands at is the one it wants on top.
+
+A confidence in [0, 1] comes from a logistic model of registration features fitted on the
+map's own revisits (``rpr-index calibrate``, stored in the manifest's ``calibration``), or, for a
+map never calibrated, the shipped one (:func:`shipped_default_calibration`); below its threshold
+the answer is ``unknown``, and two confident candidates placing the query at different poses
+make it ``ambiguous``.
 """
 
 from __future__ import annotations

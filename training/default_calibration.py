@@ -15,8 +15,10 @@ measure it (seeds 11 and 12) never see it:
    ``CALIBRATION_K`` registered; once with the entry's stored cloud and once with its raw scan
    under a random 3D rotation, since registration finds fewer inliers under SO(3) (an
    axis-aligned voxel grid) and a model fitted upright only would call turned scans unknown;
-3. one logistic model over the pooled trials (:func:`index.calibrate.fit_calibration`), its
-   threshold the lowest out-of-fold confidence whose answers were ``--target`` precise.
+3. one logistic model over the pooled trials (:func:`index.calibrate.fit_calibration`), a
+   candidate right where the query's pose through it lies within 1 m and 5 deg of the truth
+   (``--label pose``, see :func:`labelled`), its threshold the lowest out-of-fold confidence whose
+   answers were ``--target`` precise.
 
 The file keeps ``"calibrated": false``: the map still orders its candidates by agreeing support
 and refines that one (:func:`index.verification.verify`); only the status is judged by the
@@ -43,20 +45,20 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SENSORS = ("hdl64e", "vlp16", "os1-128", "livox")
 DEFAULT_ROTATIONS = ("none", "so3")  # registration's inliers fall under SO(3) (an axis-aligned voxel grid)
-QUERY_ID_STRIDE = 1_000_000
-LABELS = ("pose", "place")  # trials of different maps get distinct query ids (their folds stay apart)
+QUERY_ID_STRIDE = 1_000_000  # trials of different maps get distinct query ids (their folds stay apart)
+LABELS = ("pose", "place")
 
 
-def sensor_trials(scans, profile: str, work: Path, *, queries: int, seed: int, progress: bool,
+def sensor_trials(scans, profile: str, work: Path, encoder, *, queries: int, seed: int, progress: bool,
                   rotations: tuple[str, ...] = DEFAULT_ROTATIONS) -> list[dict]:
-    """:func:`index.calibrate.place_trials` on a map of ``scans`` (one profile), built in ``work``,
+    """:func:`index.calibrate.place_trials` on a map of ``scans`` (one profile), built in ``work``
+    with ``encoder``,
     once per rotation of the queries: ``none`` registers each sampled entry's stored cloud, any
     other its raw scan turned by that rotation (seeded by the scan's key, as the revisit
     protocol turns it). Each trial says its ``rotation``."""
     from index.build import build_index
     from index.calibrate import CALIBRATION_K, place_trials
     from index.store import MapIndex
-    from model.encoder import Encoder, default_workers
     from model.rotation import RotationSetting
     from registration import RegistrationInputError, prepare
     from training.revisit import prepare_config_for, rotated_scan, rotation_of
@@ -64,8 +66,7 @@ def sensor_trials(scans, profile: str, work: Path, *, queries: int, seed: int, p
     from training.verified_eval import write_map_folder
 
     where = work / f"index-{profile}"
-    build_index(write_map_folder(scans, work / f"map-{profile}"), where, Encoder.from_pretrained(workers=default_workers()),
-                progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none"), profile),
+    build_index(write_map_folder(scans, work / f"map-{profile}"), where, encoder, progress=progress, prepare_config=prepare_config_for(RotationSetting.parse("none"), profile),
                 registration_config=registration_config_for(profile))
     by_path = {str(Path(s.path).resolve()): s for s in scans}
     out = []
@@ -128,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, required=True, help="a simulated town of a training seed (rpr-data synth)")
     p.add_argument("--out", type=Path, required=True, help="the calibration file to write")
     p.add_argument("--sensors", default=",".join(DEFAULT_SENSORS), help="profiles, comma-separated")
-    p.add_argument("--queries", type=int, default=150, help="map entries tried per profile (twice each)")
+    p.add_argument("--queries", type=int, default=300,
+                   help="map entries tried per profile, each as a revisit and as an unmapped place, per rotation "
+                        "(default 300, what the shipped file was fitted with)")
     p.add_argument("--target", type=float, default=0.97, help="precision of the answers above the threshold")
     p.add_argument("--rotations", default=",".join(DEFAULT_ROTATIONS),
                    help="query rotations tried, comma-separated (none: the stored clouds; so3, yaw:DEG: the raw "
@@ -156,7 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.trials is not None and args.trials.is_file():
         trials = load_trials(args.trials)
     else:
+        from model.encoder import Encoder, default_workers
+
         scans = revisit.load_scans(args.data)
+        encoder = Encoder.from_pretrained(workers=default_workers())  # once for every profile's map
         trials = []
         with tempfile.TemporaryDirectory(dir=args.work) as tmp:
             for n, profile in enumerate(profiles):
@@ -164,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not mine:
                     print(f"default_calibration: error: {args.data} has no scans of {profile!r}", file=sys.stderr)
                     return 2
-                for t in sensor_trials(mine, profile, Path(tmp), queries=args.queries, seed=args.seed,
+                for t in sensor_trials(mine, profile, Path(tmp), encoder, queries=args.queries, seed=args.seed,
                                        progress=args.progress, rotations=tuple(args.rotations.split(","))):
                     trials.append({**t, "query": n * QUERY_ID_STRIDE + int(t["query"]), "profile": profile})
         if args.trials is not None:
