@@ -13,7 +13,11 @@ is re-encoded), tried twice (:func:`place_trials`):
 A logistic model over a few registration features (:mod:`index.confidence`: inliers, inlier
 ratio, fitness, RMSE, the runner-up at another place, pose agreement, registered offset) is
 fitted to which candidates are right, and the threshold is the lowest confidence at which the
-trials' answers were at least ``target_precision`` precise, measured out of fold. Both go
+trials' answers were at least ``target_precision`` precise, measured out of fold. A candidate
+is right (``label``, :func:`labelled`) where the query's pose through it lies within 1 m and
+5 deg of the entry's own (``pose``, default), or where its entry lies within ``radius_m``
+(``place``, the fit before poses were judged; maps whose entries have no orientation or no
+metric clouds fall back to it). Both go
 into the manifest's ``calibration``, which the service and ``rpr-index query`` read.
 ``method="inliers"`` keeps the earlier fit (a logistic of the inlier count on the revisit
 trials alone), and manifests calibrated that way still load and mean what they meant.
@@ -50,6 +54,7 @@ log = logging.getLogger(__name__)
 UNMAPPED_RADIUS_M = 25.0  # a query with no entry this close is from a place the map lacks
 POSE_RIGHT_M, POSE_RIGHT_DEG = 1.0, 5.0  # a trial's registered pose this close to the truth is right
 METHODS = ("logistic", "inliers")
+LABELS = ("pose", "place")
 
 
 # Candidates a calibration trial registers: as deep as the service goes for a scan it is unsure
@@ -62,7 +67,7 @@ CALIBRATION_K = max(10, DEFAULT_VERIFY_MORE_K)
 def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m: float = 5.0,
               k: int = CALIBRATION_K, max_queries: int = 200, gap: int = 50, seed: int = 0,
               progress: bool = True, method: str = "logistic",
-              unmapped_radius_m: float = UNMAPPED_RADIUS_M) -> dict:
+              unmapped_radius_m: float = UNMAPPED_RADIUS_M, label: str = "pose") -> dict:
     """Calibrate an index in place (its manifest's ``calibration``); returns the summary.
 
     Args:
@@ -71,6 +76,9 @@ def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m
         method: ``logistic`` (the feature model, default) or ``inliers`` (the earlier
             one-feature fit, kept for comparison).
         unmapped_radius_m: the held-out-place trials leave out every entry this close.
+        label: what makes a trial's candidate right (:func:`labelled`; ``logistic`` only):
+            ``pose`` (default) or ``place``. ``pose`` falls back to ``place``, and the summary
+            says why, where the map's entries give no poses to judge.
 
     Raises:
         IndexError_: the index stores no clouds, or too few revisits to fit anything.
@@ -79,6 +87,8 @@ def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m
         raise IndexError_(f"target precision must be in (0, 1], got {target_precision}")
     if method not in METHODS:
         raise IndexError_(f"calibration method must be one of {', '.join(METHODS)}, got {method!r}")
+    if label not in LABELS:
+        raise IndexError_(f"calibration label must be one of {', '.join(LABELS)}, got {label!r}")
     if not 0 < radius_m < unmapped_radius_m:
         raise IndexError_(f"need 0 < radius ({radius_m}) < unmapped radius ({unmapped_radius_m})")
     index_dir = Path(index_dir)
@@ -86,7 +96,7 @@ def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m
         mi = MapIndex.open(index_dir, expected_spec=None, mmap=False)
         try:
             summary = _calibrate(mi, target_precision, radius_m, k, max_queries, gap, seed, progress,
-                                 method=method, unmapped_radius_m=unmapped_radius_m)
+                                 method=method, unmapped_radius_m=unmapped_radius_m, label=label)
         finally:
             mi.close()
         manifest = json.loads((index_dir / MANIFEST_FILE).read_text())
@@ -184,7 +194,8 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
 
     Returns one dict per trial: ``query`` (id), ``kind``, ``features`` (n, len(FEATURES)),
     ``right`` (n,) candidate within ``radius_m``, ``pose_right`` (n,) the query's pose through
-    the candidate within 1 m and 5 deg of its true pose, ``inliers``, ``fitness`` (n,), ``mapped``.
+    the candidate within 1 m and 5 deg of its true pose, ``posed`` (the query has a true pose and
+    a candidate gave one: ``pose_right`` means something), ``inliers``, ``fitness`` (n,), ``mapped``.
     """
     if not mi.has_clouds:
         raise IndexError_(f"{mi.index_dir}: stores no registration clouds (built before verification "
@@ -248,10 +259,25 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
                 # the query's registered pose within POSE_RIGHT_M / POSE_RIGHT_DEG of its true one
                 "pose_right": np.array([s.pose is not None and truth is not None and _pose_within(s.pose, truth)
                                         for s in scored], bool),
+                "posed": truth is not None and any(s.pose is not None for s in scored),
                 "inliers": np.array([s.inliers for s in scored], np.int64),
                 "fitness": np.array([s.fitness for s in scored], np.float64),
                 "mapped": bool(kind == "revisit" and (keep & (dist <= radius_m)).any())})
     return trials
+
+
+def labelled(trials: list[dict], label: str) -> list[dict]:
+    """``trials`` (:func:`place_trials`) with ``right`` as ``label`` (:data:`LABELS`) says.
+
+    ``place``: the candidate's entry lies within ``radius_m`` of the query. A neighbour 7 m on
+    that registers the query exactly is then wrong, and the fit learns to distrust the registered
+    offset itself: fitted so, the shipped default gave 8 of the demo's 20 right poses, its
+    queries 3-5 m off the lane the map drove the other way. ``pose``: the query's pose through
+    the candidate lies within 1 m and 5 deg of its true pose, what a robot acts on.
+    """
+    if label not in LABELS:
+        raise ValueError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
+    return trials if label == "place" else [{**t, "right": t["pose_right"]} for t in trials]
 
 
 def _pose_within(pose: np.ndarray, truth: np.ndarray) -> bool:
@@ -313,7 +339,7 @@ def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: 
 
 def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries: int, gap: int,
                seed: int, progress: bool, method: str = "logistic",
-               unmapped_radius_m: float = UNMAPPED_RADIUS_M) -> dict:
+               unmapped_radius_m: float = UNMAPPED_RADIUS_M, label: str = "pose") -> dict:
     if method == "inliers":
         return _calibrate_inliers(mi, target, radius_m, k, max_queries, gap, seed, progress)
     trials = place_trials(mi, radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k,
@@ -321,12 +347,22 @@ def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries
     if len({t["query"] for t in trials}) < 10:
         raise IndexError_(f"{mi.index_dir}: {len(trials)} calibration trials; need at least 10 queries "
                           "with stored clouds")
+    label_note = None
+    if label == "pose" and not all(t["posed"] for t in trials):
+        # one rule for the whole fit: a model half on poses and half on places means neither
+        unposed = sum(not t["posed"] for t in trials)
+        label_note = (f"{unposed} of {len(trials)} trials have no pose to judge (entries without orientation, "
+                      "or clouds without metric scale): labelled by place")
+        log.warning("calibration: %s", label_note)
+        label = "place"
     try:
-        calibration, summary = fit_calibration(trials, target, seed=seed)
+        calibration, summary = fit_calibration(labelled(trials, label), target, seed=seed)
     except IndexError_ as e:
         raise IndexError_(f"{mi.index_dir}: {e}") from None
-    calibration.update(radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k)
-    summary = {"calibration": calibration, **summary}
+    calibration.update(radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k, label=label)
+    summary = {"calibration": calibration, **summary, "label": label}
+    if label_note:
+        summary["label_note"] = label_note
     log.info("calibration: %s", {key: v for key, v in summary.items() if key != "calibration"})
     return summary
 
@@ -352,7 +388,7 @@ def _calibrate_inliers(mi: MapIndex, target: float, radius_m: float, k: int, max
     passed = s >= cut
     unmapped = ~np.array(mapped, bool)
     summary = {
-        "calibration": calibration,
+        "calibration": calibration, "label": "place",  # revisit_trials judge by place
         "queries": len(s), "correct_at_1": int(c.sum()),
         "precision_matched": round(float(c[passed].mean()), 4) if passed.any() else None,
         "recall_matched": round(float(passed[c].mean()), 4) if c.any() else None,

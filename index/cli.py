@@ -139,6 +139,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--method", choices=("logistic", "inliers"), default="logistic",
                    help="logistic: a model over registration features, with held-out-place trials (default); "
                         "inliers: the earlier logistic of the inlier count")
+    c.add_argument("--label", choices=("pose", "place"), default="pose",
+                   help="what makes a trial's answer right: pose, the query's registered pose within 1 m and "
+                        "5 deg of the truth (default; maps without orientations fall back to place); place, the "
+                        "answer's entry within --radius (--method inliers always judges by place)")
     c.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     c.add_argument("--json", action="store_true")
 
@@ -442,7 +446,8 @@ def _calibrate(args) -> int:
     from index.calibrate import calibrate
 
     summary = calibrate(args.index_dir, target_precision=args.target_precision, radius_m=args.radius,
-                        k=args.k, max_queries=args.queries, progress=not args.no_progress, method=args.method)
+                        k=args.k, max_queries=args.queries, progress=not args.no_progress, method=args.method,
+                        label=args.label)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -452,7 +457,11 @@ def _calibrate(args) -> int:
     basis = (f">= {cal['inlier_threshold']:.0f} inliers" if cal.get("inlier_threshold") is not None
              else f"a logistic of {', '.join(cal.get('features', []))}")
     print(f"  threshold: confidence {cal['threshold']:.3f} ({basis}) for precision {cal['target_precision']}")
-    print(f"  matched answers: precision {summary['precision_matched']}, recall {summary['recall_matched']}")
+    if summary.get("label_note"):
+        print(f"  {summary['label_note']}")
+    right = {"pose": "pose within 1 m and 5 deg", "place": f"entry within {cal.get('radius_m', args.radius):g} m"}
+    print(f"  matched answers ({right.get(summary.get('label', 'place'))}): precision {summary['precision_matched']}, "
+          f"recall {summary['recall_matched']}")
     if summary["unmapped_queries"]:
         print(f"  queries of places the map lacks: {summary['unmapped_queries']}, "
               f"answered unknown {summary['unmapped_unknown']}")

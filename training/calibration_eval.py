@@ -68,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="also judge every query's registrations under the calibration in FILE (a manifest's "
                         "'calibration' or index/default_calibration.json); 'legacy' alone is the uncalibrated "
                         "default before the shipped model (15 inliers). Repeatable")
+    p.add_argument("--fits", default="inliers,logistic:place,logistic",
+                   help="rpr-index calibrate fits compared, METHOD[:LABEL] comma-separated; the last is the map's "
+                        "(default inliers,logistic:place,logistic: the earlier two and today's, by pose)")
     p.add_argument("--progress", action="store_true", help="progress bars")
     p.add_argument("--pool", type=Path, nargs="+", default=None, metavar="FOLDER",
                    help="instead of running: pool the calibration.json of earlier runs' --out folders (towns of "
@@ -110,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             scans, Encoder.from_pretrained(workers=default_workers()), settings=args.settings.split(","),
             regions=(read_dataset_json(args.data) or {}).get("test_regions", []), map_runs=map_runs, k=args.k, radius=5.0,
             balanced_queries=args.queries, calibration_queries=args.calibration_queries,
-            calibration_methods=("inliers", "logistic"), work_dir=args.work, progress=args.progress,
+            calibration_methods=args.fits.split(","), work_dir=args.work, progress=args.progress,
             index_dir=args.index, more_k=args.more_k, calibrate_map=not args.uncalibrated, judge_under=judge)
     except RprError as exc:
         print(f"calibration_eval: error [{exc.code}]: {exc}", file=sys.stderr)

@@ -17,7 +17,7 @@ measure it (seeds 11 and 12) never see it:
    axis-aligned voxel grid) and a model fitted upright only would call turned scans unknown;
 3. one logistic model over the pooled trials (:func:`index.calibrate.fit_calibration`), a
    candidate right where the query's pose through it lies within 1 m and 5 deg of the truth
-   (``--label pose``, see :func:`labelled`), its threshold the lowest out-of-fold confidence whose
+   (``--label pose``, see :func:`index.calibrate.labelled`), its threshold the lowest out-of-fold confidence whose
    answers were ``--target`` precise.
 
 The file keeps ``"calibrated": false``: the map still orders its candidates by agreeing support
@@ -46,7 +46,6 @@ log = logging.getLogger(__name__)
 DEFAULT_SENSORS = ("hdl64e", "vlp16", "os1-128", "livox")
 DEFAULT_ROTATIONS = ("none", "so3")  # registration's inliers fall under SO(3) (an axis-aligned voxel grid)
 QUERY_ID_STRIDE = 1_000_000  # trials of different maps get distinct query ids (their folds stay apart)
-LABELS = ("pose", "place")
 
 
 def sensor_trials(scans, profile: str, work: Path, encoder, *, queries: int, seed: int, progress: bool,
@@ -91,20 +90,6 @@ def sensor_trials(scans, profile: str, work: Path, encoder, *, queries: int, see
     return out
 
 
-def labelled(trials: list[dict], label: str) -> list[dict]:
-    """``trials`` with ``right`` as ``label`` says (:data:`LABELS`).
-
-    ``place`` (``rpr-index calibrate``'s): the candidate's entry lies within 5 m of the query. A
-    neighbour 7 m on that registers the query exactly is then wrong, and the fit learns to
-    distrust the registered offset itself: the demo's queries, 3-5 m from the lane the map
-    drove the other way, came out ``unknown`` with right poses (12 of 20). ``pose``: the query's
-    pose through the candidate lies within 1 m and 5 deg of its true pose, what a robot acts on.
-    """
-    if label not in LABELS:
-        raise ValueError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
-    return trials if label == "place" else [{**t, "right": t["pose_right"]} for t in trials]
-
-
 def summarise_answers(trials: list[dict], calibration: dict) -> dict:
     """Figures of ``calibration`` on ``trials`` it was fitted on (optimistic; the out-of-fold ones
     are ``fit_calibration``'s): revisits with a place in the map answered above the threshold and
@@ -136,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rotations", default=",".join(DEFAULT_ROTATIONS),
                    help="query rotations tried, comma-separated (none: the stored clouds; so3, yaw:DEG: the raw "
                         "scans turned; default none,so3)")
-    p.add_argument("--label", choices=LABELS, default="pose",
+    p.add_argument("--label", choices=("pose", "place"), default="pose",
                    help="what makes a candidate right: 'pose', the query's registered pose within 1 m and 5 deg "
                         "of the truth (default); 'place', its entry within 5 m of the query (rpr-index calibrate's)")
     p.add_argument("--seed", type=int, default=0)
@@ -151,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from datasets.layout import read_dataset_json
-    from index.calibrate import fit_calibration
+    from index.calibrate import fit_calibration, labelled
     from training import revisit
 
     t0 = time.perf_counter()

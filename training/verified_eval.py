@@ -133,6 +133,18 @@ def _errors(rows: list[dict]) -> dict:
             "p95_deg": _pct(d, 95)}
 
 
+def _pose_right(q: dict) -> bool:
+    """The query's answered pose lies within 1 m and 5 deg of its true pose."""
+    from index.calibrate import POSE_RIGHT_DEG, POSE_RIGHT_M
+
+    return (q.get("pose_error_m") is not None and q["pose_error_m"] <= POSE_RIGHT_M
+            and q["pose_error_deg"] <= POSE_RIGHT_DEG)
+
+
+def _share(flags: list[bool]) -> float | None:
+    return round(100.0 * sum(flags) / len(flags), 2) if flags else None
+
+
 def summarise(per_query: list[dict], k: int) -> dict:
     """The figures of one rotation setting from the per-query records."""
     mapped = [q for q in per_query if q["mapped"]]
@@ -165,6 +177,9 @@ def summarise(per_query: list[dict], k: int) -> dict:
         "matched": len(matched),
         "matched_precision": rate(matched, "right_after"),
         "matched_recall": rate(mapped, "matched_right"),
+        # judged by pose (index.calibrate's POSE_RIGHT_M / POSE_RIGHT_DEG): what a robot acts on
+        "matched_pose_precision": _share([_pose_right(q) for q in matched]),
+        "matched_pose_recall": _share([q["status"] == "matched" and _pose_right(q) for q in mapped]),
         "unmapped_unknown": rate(unmapped, "unknown"),
         "unmapped_not_matched": rate(unmapped, "not_matched"),
         "status_counts": {s: sum(q["status"] == s for q in judged) for s in ("matched", "ambiguous", "unknown")},
@@ -216,7 +231,8 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
             many mapped (a map scan within ``radius``) and as many unmapped (none within
             ``unmapped_radius``) queries, each evenly spread: precision on unmapped places
             needs enough of them.
-        calibration_methods: ``rpr-index calibrate`` methods (``logistic``, ``inliers``) fitted
+        calibration_methods: ``rpr-index calibrate`` methods (``logistic``, ``inliers``), each
+            with its ``--label`` after a colon where not the default (``logistic:place``), fitted
             one after the other; every query is registered once and judged under each
             (:func:`index.verification.rescore`), so they compare on the same registrations. The
             last is the index's and the one ``settings`` reports; ``by_calibration`` has all.
@@ -275,12 +291,13 @@ def evaluate_verified(scans: Sequence[Scan], encoder, *, settings: Sequence[str]
             from index.calibrate import calibrate
 
             for method in calibration_methods:
+                fit, _, label = method.partition(":")  # e.g. logistic:place
                 try:
                     # the trials as deep as the answers go (index.calibrate.CALIBRATION_K)
                     calibration = calibrate(where, max_queries=calibration_queries, k=max(k, more_k),
                                             radius_m=radius,
-                                            progress=progress, seed=seed, method=method,
-                                            unmapped_radius_m=unmapped_radius)
+                                            progress=progress, seed=seed, method=fit,
+                                            unmapped_radius_m=unmapped_radius, label=label or "pose")
                 except IndexError_ as e:
                     calibration = {"calibrated": False, "reason": str(e)}
                     log.warning("calibration (%s) skipped: %s", method, e)
@@ -460,12 +477,14 @@ def markdown(results: dict) -> str:
         lines.append("")
         compared = r.get("by_calibration") or {}
         if compared:
-            lines += ["The same registrations judged under each calibration (`rpr-index calibrate --method`; "
-                      "`inliers`: a logistic of the inlier count, `logistic`: the feature model; the figures on "
-                      "the map's own trials are out of fold):", "",
+            lines += ["The same registrations judged under each calibration (`rpr-index calibrate --method`, "
+                      "after a colon its `--label`; `inliers`: a logistic of the inlier count, `logistic`: the "
+                      "feature model; the figures on the map's own trials are out of fold, judged by the fit's "
+                      "label). Matched precision and recall by place (the first entry within the radius) and by "
+                      "pose (the answered pose within 1 m and 5 deg):", "",
                       "| calibration | threshold | on its own trials: precision / unknown | rotation | R@1 after | "
-                      "R@25 before | matched | matched precision | matched recall | unmapped unknown | "
-                      "pose err. median m / deg |",
+                      "R@25 before | matched | matched precision, place / pose | matched recall, place / pose | "
+                      "unmapped unknown | pose err. median m / deg |",
                       "|---|---|---|---|---|---|---|---|---|---|---|"]
             for method, c in compared.items():
                 own = c.get("summary") or {}
@@ -475,7 +494,8 @@ def markdown(results: dict) -> str:
                         f"| {method} | {c['calibration'].get('threshold', float('nan')):.3f} | "
                         f"{_c(_pc(own.get('precision_matched')))} / {_c(_pc(own.get('unmapped_unknown')))} | {label} | "
                         f"{_c(s['recall_at_1_after'])} | {_c(s['recall_at_25_before'])} | {s['matched']} | "
-                        f"{_c(s['matched_precision'])} | {_c(s['matched_recall'])} | {_c(s['unmapped_unknown'])} | "
+                        f"{_c(s['matched_precision'])} / {_c(s.get('matched_pose_precision'))} | "
+                        f"{_c(s['matched_recall'])} / {_c(s.get('matched_pose_recall'))} | {_c(s['unmapped_unknown'])} | "
                         f"{_c(e['median_m'], 3)} / {_c(e['median_deg'], 2)} |")
             lines.append("")
     return "\n".join(lines) + "\n"

@@ -275,3 +275,51 @@ def test_trials_say_whose_registered_pose_of_the_query_is_right(livox_index):
     assert sum(int(t["pose_right"].sum()) for t in plain if t["kind"] == "revisit") > 0
     assert [t["pose_right"].tolist() for t in same] == [t["pose_right"].tolist() for t in plain]
     assert not any(t["pose_right"].any() for t in lied)
+
+
+def test_calibrate_labels_by_pose_unless_told_otherwise(livox_index, tmp_path):
+    """The default fit judges a candidate by the query's registered pose and says so; ``place``
+    keeps the earlier labels; an unknown label is refused before anything is registered."""
+    import shutil
+
+    from index.calibrate import calibrate
+
+    idx = tmp_path / "idx"
+    shutil.copytree(livox_index, idx)
+    pose = calibrate(idx, max_queries=20, gap=30, k=5, progress=False)
+    assert pose["label"] == pose["calibration"]["label"] == "pose" and "label_note" not in pose
+    place = calibrate(idx, max_queries=20, gap=30, k=5, progress=False, label="place")
+    assert place["calibration"]["label"] == "place"
+    assert json.loads((idx / "manifest.json").read_text())["calibration"]["label"] == "place"
+    with pytest.raises(IndexError_, match="label must be one of pose, place"):
+        calibrate(idx, label="entry", progress=False)
+
+
+def test_a_map_without_metric_clouds_is_calibrated_by_place_and_says_why(small_map, tmp_path):
+    """Benchmark-form submaps (normalised, no scale) give no metric pose to judge a registration
+    by: the fit falls back to place labels for every trial and the summary names the reason."""
+    from index.build import build_index
+    from index.calibrate import calibrate
+    from tests.index.helpers import HistogramEncoder
+
+    map_dir, _ = small_map
+    build_index(map_dir, tmp_path / "idx", HistogramEncoder(), progress=False, workers=0)
+    summary = calibrate(tmp_path / "idx", max_queries=20, k=5, progress=False)
+    assert summary["label"] == summary["calibration"]["label"] == "place"
+    assert "have no pose to judge" in summary["label_note"]
+
+
+def test_rpr_index_calibrate_says_what_it_judged_by(livox_index, tmp_path, capsys):
+    import shutil
+
+    from index.cli import main
+
+    idx = tmp_path / "idx"
+    shutil.copytree(livox_index, idx)
+    assert main(["calibrate", str(idx), "--queries", "20", "-k", "5", "--no-progress"]) == 0
+    assert "matched answers (pose within 1 m and 5 deg): precision" in capsys.readouterr().out
+    assert main(["calibrate", str(idx), "--queries", "20", "-k", "5", "--no-progress", "--label", "place"]) == 0
+    assert "matched answers (entry within 5 m): precision" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", str(idx), "--label", "entry"])
+    assert exc.value.code == 2 and "invalid choice: 'entry'" in capsys.readouterr().err

@@ -101,3 +101,25 @@ def test_pooling_a_folder_without_results_is_an_error(tmp_path, capsys):
 
     assert main(["--pool", str(tmp_path / "none"), "--out", str(tmp_path / "p")]) == 4
     assert "calibration.json: missing" in capsys.readouterr().err
+
+
+def test_matched_answers_are_also_judged_by_their_pose():
+    """A `matched` answer at a right place whose pose is 3 m off counts right by place and wrong
+    by pose; a right pose through an entry 8 m on counts the other way round."""
+    from training.verified_eval import summarise
+
+    def rec(mapped, status, right_after, err_m, err_deg):
+        return {"mapped": mapped, "unmapped": not mapped, "status": status, "right_after": right_after,
+                "matched_right": status == "matched" and right_after, "right_before_1": right_after,
+                "right_before_k": right_after, "right_before_25": right_after, "unknown": status == "unknown",
+                "not_matched": status != "matched", "opposite": False, "best_inliers": 30, "best_fitness": 0.5,
+                "verify_ms": 10.0, "pose_error_m": err_m, "pose_error_deg": err_deg}
+
+    rows = [rec(True, "matched", True, 0.1, 0.5), rec(True, "matched", True, 3.0, 1.0),
+            rec(True, "matched", False, 0.4, 2.0), rec(True, "matched", True, 0.2, 8.0),
+            rec(True, "unknown", True, 0.1, 0.1), rec(False, "matched", False, 30.0, 90.0),
+            rec(False, "unknown", False, None, None)]
+    s = summarise(rows, 3)
+    assert s["matched"] == 5 and s["matched_precision"] == 60.0  # 3 of 5 at the right place
+    assert s["matched_pose_precision"] == 40.0  # 0.1 m / 0.5 deg and 0.4 m / 2 deg
+    assert s["matched_recall"] == 60.0 and s["matched_pose_recall"] == 40.0  # of 5 mapped

@@ -64,7 +64,7 @@ def test_a_refit_from_kept_trials_writes_a_default_the_index_accepts(tmp_path):
 
 
 def test_pose_labels_count_a_right_pose_wherever_its_entry_lies():
-    from training.default_calibration import labelled
+    from index.calibrate import labelled
 
     trials = _trials()
     place, pose = labelled(trials, "place"), labelled(trials, "pose")
