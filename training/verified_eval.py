@@ -505,7 +505,8 @@ def _calibration_text(cal: dict) -> str:
     if not cal.get("calibrated"):
         return " (uncalibrated: the shipped default model, index/default_calibration.json)"
     if cal.get("model") == "logistic":
-        return f" (threshold {cal['threshold']:.3f} on a logistic of {', '.join(cal['features'])})"
+        return (f" (threshold {cal['threshold']:.3f} on a logistic of {', '.join(cal['features'])}, "
+                f"labelled by {cal.get('label', 'place')})")
     return f" (threshold {cal.get('threshold'):.3f}, {cal.get('inlier_threshold')} inliers)"
 
 
