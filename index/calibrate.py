@@ -48,7 +48,6 @@ from index.verification import (
     threshold_for_precision,
 )
 from registration import RegCloud, pose_error, verify_candidates
-from registration.verify import AGREE_DEG, AGREE_M
 
 log = logging.getLogger(__name__)
 
@@ -257,9 +256,9 @@ def place_trials(mi: MapIndex, *, radius_m: float = 5.0, unmapped_radius_m: floa
             trials.append({
                 "query": q.id, "kind": kind, "features": candidate_features(scored),
                 "right": np.array([dist[row_of[cid]] <= radius_m for cid, _ in stored], bool),
-                "pose_right": np.array([s.pose is not None and truth is not None
-                                        and pose_is_right(s.pose, truth, refined=res.refined)
-                                        for s, res in zip(scored, results, strict=True)], bool),
+                # the query's registered pose within POSE_RIGHT_M / POSE_RIGHT_DEG of its true one
+                "pose_right": np.array([s.pose is not None and truth is not None and _pose_within(s.pose, truth)
+                                        for s in scored], bool),
                 "posed": truth is not None and any(s.pose is not None for s in scored),
                 "inliers": np.array([s.inliers for s in scored], np.int64),
                 "fitness": np.array([s.fitness for s in scored], np.float64),
@@ -281,17 +280,9 @@ def labelled(trials: list[dict], label: str) -> list[dict]:
     return trials if label == "place" else [{**t, "right": t["pose_right"]} for t in trials]
 
 
-def pose_is_right(pose: np.ndarray, truth: np.ndarray, *, refined: bool = True) -> bool:
-    """A trial's registered pose of the query counts as right: within POSE_RIGHT_M and
-    POSE_RIGHT_DEG of the truth where the fine step refined it, and within what verification
-    takes for the same pose (registration.AGREE_M / AGREE_DEG) where it is the global estimate
-    alone. Only the candidate with the most global inliers is refined (``fine_candidates``); the
-    strict bar on the others' rough estimates would call right registrations wrong and teach
-    the model to distrust what makes them right."""
+def _pose_within(pose: np.ndarray, truth: np.ndarray) -> bool:
     metres, degrees = pose_error(pose, truth)
-    if refined:
-        return metres <= POSE_RIGHT_M and degrees <= POSE_RIGHT_DEG
-    return metres <= AGREE_M and degrees <= AGREE_DEG
+    return metres <= POSE_RIGHT_M and degrees <= POSE_RIGHT_DEG
 
 
 def best_of(conf: np.ndarray, inliers: np.ndarray) -> int:

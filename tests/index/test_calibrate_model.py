@@ -323,25 +323,3 @@ def test_rpr_index_calibrate_says_what_it_judged_by(livox_index, tmp_path, capsy
     with pytest.raises(SystemExit) as exc:
         main(["calibrate", str(idx), "--label", "entry"])
     assert exc.value.code == 2 and "invalid choice: 'entry'" in capsys.readouterr().err
-
-
-def test_a_rough_pose_is_judged_by_the_bar_verification_agrees_poses_by():
-    """A refined pose is right within 1 m and 5 deg; a global estimate the fine step did not
-    refine is right within 2 m and 10 deg (registration.AGREE_M / AGREE_DEG), as verification
-    takes two such estimates for the same pose."""
-    from index.calibrate import pose_is_right
-
-    truth = np.eye(4)
-    off = np.eye(4)
-    off[0, 3] = 1.5
-    turned = np.eye(4)
-    c, s = math.cos(math.radians(7)), math.sin(math.radians(7))
-    turned[:2, :2] = [[c, -s], [s, c]]
-    near = np.eye(4)
-    near[1, 3] = 0.6
-    assert pose_is_right(near, truth) and pose_is_right(near, truth, refined=False)
-    assert not pose_is_right(off, truth) and pose_is_right(off, truth, refined=False)
-    assert not pose_is_right(turned, truth) and pose_is_right(turned, truth, refined=False)
-    far = np.eye(4)
-    far[0, 3] = 2.5
-    assert not pose_is_right(far, truth, refined=False)
