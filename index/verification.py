@@ -93,6 +93,7 @@ class VerifiedCandidate:
     time_ms: float
     correspondences: int = 0  # mutual feature matches the global step weighed (inlier ratio's denominator)
     offset_m: float = float("nan")  # |translation| query -> entry, metres (NaN: benchmark-form entry)
+    refined: bool = False  # the fine step ran on ``transform`` (else the global estimate alone)
 
 
 @dataclass(frozen=True)
@@ -264,6 +265,7 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
         verified += more
         by_id.update(more_by_id)
         verdict = rescore(verified, by_id, cal)
+    verdict, verified = _refine_answer(map_index, query, verdict, verified, by_id, cfg, cal)
     extra = _entry_at_pose(map_index, verdict, by_id, cfg.fine_min_inliers)
     if extra is not None:  # the map holds an entry nearer the verified pose than any candidate
         stored = map_index.cloud(extra.id)
@@ -271,6 +273,35 @@ def verify(map_index, query_points: np.ndarray | PreparedQuery, candidate_ids: l
         by_id[extra.id] = extra
         verdict = rescore([*verified, _verified(-1, extra.id, stored, r, extra)], by_id, cal)
     return replace(verdict, verify_ms=(time.perf_counter() - t0) * 1e3)
+
+
+# Re-registrations of the answer at most: refining it changes its scores, and another unrefined
+# candidate may come out on top; the bound keeps the cost to two registrations more a query.
+MAX_ANSWER_REFINEMENTS = 2
+
+
+def _refine_answer(map_index, query: RegCloud, verdict: Verdict, verified: list[VerifiedCandidate],
+                   by_id: dict[int, SubmapRecord], cfg: RegistrationConfig,
+                   cal: dict) -> tuple[Verdict, list[VerifiedCandidate]]:
+    """The verdict with its answer's registration refined by the fine step, where it was not.
+
+    Registration refines only the candidate with the most global inliers (``fine_candidates``,
+    ``fine_order``), but a calibrated map answers with the most *confident*, often another one,
+    whose pose would then be its global estimate alone. The answer is registered again with the
+    fine step and the candidates judged again."""
+    for _ in range(MAX_ANSWER_REFINEMENTS):
+        best = verdict.best
+        if (best is None or best.refined or best.rank_before < 0 or cfg.fine_method == "none"
+                or best.inliers < max(3, cfg.fine_min_inliers)):
+            break
+        stored = map_index.cloud(best.id)
+        if stored is None:
+            break
+        [r] = verify_candidates(query, [RegCloud.from_compact(stored.arrays)], replace(cfg, fine_candidates=None))
+        again = _verified(best.rank_before, best.id, stored, r, by_id.get(best.id))
+        verified = [again if v.id == best.id else v for v in verified]
+        verdict = rescore(verified, by_id, cal)
+    return verdict, verified
 
 
 def map_registration_config(map_index) -> RegistrationConfig:
@@ -311,7 +342,8 @@ def _verified(rank: int, cid: int, stored, r, rec: SubmapRecord | None) -> Verif
         id=cid, rank_before=rank, transform=transform, pose=pose, fitness=float(r.fitness),
         inliers=int(r.inliers), rmse=float(r.rmse), confidence=0.0, metric=stored.metric,
         time_ms=float(r.time_ms), correspondences=int(r.correspondences),
-        offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan)
+        offset_m=float(np.linalg.norm(r.transform[:3, 3])) if stored.metric else math.nan,
+        refined=bool(r.refined))
 
 
 def _entry_at_pose(map_index, verdict: Verdict, records_by_id: dict[int, SubmapRecord],

@@ -323,3 +323,28 @@ def test_rpr_index_calibrate_says_what_it_judged_by(livox_index, tmp_path, capsy
     with pytest.raises(SystemExit) as exc:
         main(["calibrate", str(idx), "--label", "entry"])
     assert exc.value.code == 2 and "invalid choice: 'entry'" in capsys.readouterr().err
+
+
+def test_a_calibrated_answer_is_refined_also_when_it_is_not_the_most_inliers(livox_index):
+    """Registration refines the candidate with the most global inliers; a calibrated map answers
+    with the most confident (the shipped model weighs fitness and support above inliers). Real
+    Livox keyframes: every answer with enough inliers for the fine step comes back refined, and
+    some of them are not the candidate with the most inliers."""
+    from index.store import MapIndex
+    from index.verification import DEFAULT_CALIBRATION, verify
+    from model.io import read_scan
+
+    cal = {**DEFAULT_CALIBRATION, "calibrated": True, "threshold": 0.0}
+    answered_other = 0
+    with MapIndex.open(livox_index, expected_spec=None) as mi:
+        for qid in (5, 40, 70, 100, 130):
+            points = read_scan(mi.get(qid).source, "pcd")
+            others = [i for i in range(0, 140, 7) if abs(i - qid) > 20][:10]
+            verdict = verify(mi, points, others, calibration=cal)
+            best = verdict.best
+            assert best is not None
+            if best.inliers >= 5:
+                assert best.refined, qid
+            searched = [c for c in verdict.candidates if c.rank_before >= 0]
+            answered_other += best.inliers < max(c.inliers for c in searched)
+    assert answered_other >= 1
