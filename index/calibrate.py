@@ -63,6 +63,12 @@ LABELS = ("pose", "place")
 # unmapped queries `matched` (CHANGELOG).
 CALIBRATION_K = max(10, DEFAULT_VERIFY_MORE_K)
 
+# The lowest threshold a map's own fit may set: the model's probability that its answer is right.
+# A map's trials are few, and a place it confuses may be missing from them: fitted by pose on
+# seed 32's town, the out-of-fold cut fell to 0.58 and 5 of its 167 `matched` answers to
+# queries were wrong, at confidences 0.60-0.77, where right answers had 0.93-1.00 (CHANGELOG).
+CONFIDENCE_FLOOR = 0.9
+
 
 def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m: float = 5.0,
               k: int = CALIBRATION_K, max_queries: int = 200, gap: int = 50, seed: int = 0,
@@ -292,12 +298,14 @@ def best_of(conf: np.ndarray, inliers: np.ndarray) -> int:
 
 
 def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: int = 0,
-                    features: tuple[str, ...] = FEATURES, l2: float = 1.0) -> tuple[dict, dict]:
+                    features: tuple[str, ...] = FEATURES, l2: float = 1.0,
+                    floor: float = 0.0) -> tuple[dict, dict]:
     """Fit the confidence model on ``trials`` (:func:`place_trials`) and choose its threshold.
 
     The model is fitted on every candidate (right or not); the threshold is the lowest
     confidence at which the trials' *answers* were at least ``target`` precise, judged on
-    out-of-fold confidences (folds by query entry, so an entry's two trials fall together).
+    out-of-fold confidences (folds by query entry, so an entry's two trials fall together), and
+    at least ``floor`` (``rpr-index calibrate``: :data:`CONFIDENCE_FLOOR`).
     Returns (calibration for the manifest, summary figures measured out of fold).
     """
     if not trials:
@@ -323,8 +331,10 @@ def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: 
     cut = threshold_for_precision(conf, right, target)
     model = fit_logistic_model(x, y, names=features, l2=l2)
     threshold = float(cut) if cut is not None else 1.0  # no cut reaches the target: nothing is matched
+    threshold = max(threshold, floor)
     passed = conf >= threshold
     calibration = {**model, "calibrated": True, "target_precision": target, "threshold": threshold,
+                   "threshold_fitted": float(cut) if cut is not None else None, "threshold_floor": floor,
                    "samples": len({t["query"] for t in trials}), "trials": len(trials), "candidates": int(len(y)), "reached_target": cut is not None}
     summary = {
         "queries": len({t["query"] for t in trials}), "trials": len(trials),
@@ -356,7 +366,7 @@ def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries
         log.warning("calibration: %s", label_note)
         label = "place"
     try:
-        calibration, summary = fit_calibration(labelled(trials, label), target, seed=seed)
+        calibration, summary = fit_calibration(labelled(trials, label), target, seed=seed, floor=CONFIDENCE_FLOOR)
     except IndexError_ as e:
         raise IndexError_(f"{mi.index_dir}: {e}") from None
     calibration.update(radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k, label=label)

@@ -93,6 +93,18 @@ def test_a_fit_on_synthetic_trials_reaches_its_target_precision_on_held_out_ones
     assert summary["precision_matched"] >= 0.99 and summary["unmapped_unknown"] >= 0.95
 
 
+def test_a_floor_raises_a_threshold_the_trials_set_too_low_and_says_so():
+    trials = _trials(600, seed=3)
+    cal, _ = fit_calibration(trials, 0.9)
+    fitted = cal["threshold"]
+    assert cal["threshold_fitted"] == fitted and cal["threshold_floor"] == 0.0 and fitted < 0.95
+    floored, summary = fit_calibration(trials, 0.9, floor=0.95)
+    assert floored["threshold"] == 0.95 and floored["threshold_fitted"] == pytest.approx(fitted)
+    assert floored["weights"] == cal["weights"]  # the model is the same; only its bar moved
+    high, _ = fit_calibration(trials, 0.9, floor=fitted / 2)
+    assert high["threshold"] == pytest.approx(fitted)  # a floor below the fitted cut changes nothing
+
+
 def test_the_inlier_count_alone_cannot_reach_that_precision_on_the_same_trials():
     """What the model is for: on the same trials a threshold on inliers is far less precise or recalls little."""
     train, test = _trials(1500, seed=1), _trials(3000, seed=2)
@@ -229,6 +241,8 @@ def test_calibrate_writes_a_calibration_verify_applies(livox_index, tmp_path, me
     cal = json.loads((idx / "manifest.json").read_text())["calibration"]
     assert cal == summary["calibration"] and cal["calibrated"] and 0 <= cal["threshold"] <= 1
     assert ("model" in cal) == (method == "logistic") and ("inlier_threshold" in cal) == (method == "inliers")
+    if method == "logistic":  # a map's own fit never sets its bar below the model's 90%
+        assert cal["threshold"] >= 0.9 and cal["threshold_floor"] == 0.9
     with MapIndex.open(idx, expected_spec=None) as mi:
         rec = mi.get(70)
         points = read_scan(rec.source, "pcd")
