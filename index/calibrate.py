@@ -69,6 +69,13 @@ CALIBRATION_K = max(10, DEFAULT_VERIFY_MORE_K)
 # queries were wrong, at confidences 0.60-0.77, where right answers had 0.93-1.00 (CHANGELOG).
 CONFIDENCE_FLOOR = 0.9
 
+# Fewest feature matches under a `matched` answer of a map's own fit, whatever its confidence: on
+# the grid towns of seeds 31 and 32, every wrong `matched` answer of a fit by pose registered an
+# unmapped query onto another crossing turned 90 or 180 deg, with 4-12 inliers and a fitness
+# (0.4-0.6) the model trusts (confidence up to 0.99). 15 is the bar the uncalibrated default
+# used before its model (LEGACY_DEFAULT_CALIBRATION), not a value fitted to those answers.
+MIN_MATCHED_INLIERS = 15
+
 
 def calibrate(index_dir: str | Path, *, target_precision: float = 0.99, radius_m: float = 5.0,
               k: int = CALIBRATION_K, max_queries: int = 200, gap: int = 50, seed: int = 0,
@@ -299,13 +306,14 @@ def best_of(conf: np.ndarray, inliers: np.ndarray) -> int:
 
 def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: int = 0,
                     features: tuple[str, ...] = FEATURES, l2: float = 1.0,
-                    floor: float = 0.0) -> tuple[dict, dict]:
+                    floor: float = 0.0, min_inliers: int = 0) -> tuple[dict, dict]:
     """Fit the confidence model on ``trials`` (:func:`place_trials`) and choose its threshold.
 
     The model is fitted on every candidate (right or not); the threshold is the lowest
     confidence at which the trials' *answers* were at least ``target`` precise, judged on
     out-of-fold confidences (folds by query entry, so an entry's two trials fall together), and
-    at least ``floor`` (``rpr-index calibrate``: :data:`CONFIDENCE_FLOOR`).
+    at least ``floor`` (``rpr-index calibrate``: :data:`CONFIDENCE_FLOOR`). An answer with fewer
+    than ``min_inliers`` inliers never passes (:data:`MIN_MATCHED_INLIERS`; the manifest keeps it).
     Returns (calibration for the manifest, summary figures measured out of fold).
     """
     if not trials:
@@ -322,7 +330,8 @@ def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: 
     for t, stop in zip(trials, ends, strict=True):
         c = oof[stop - len(t["right"]):stop]
         b = best_of(c, t["inliers"])
-        answer_conf.append(c[b])
+        # an answer on too few inliers never passes: below every threshold
+        answer_conf.append(c[b] if t["inliers"][b] >= min_inliers else -1.0)
         answer_right.append(bool(t["right"][b]))
         mapped.append(t["mapped"])
         held.append(t["kind"] == "held_out")
@@ -331,10 +340,11 @@ def fit_calibration(trials: list[dict], target: float, *, folds: int = 5, seed: 
     cut = threshold_for_precision(conf, right, target)
     model = fit_logistic_model(x, y, names=features, l2=l2)
     threshold = float(cut) if cut is not None else 1.0  # no cut reaches the target: nothing is matched
-    threshold = max(threshold, floor)
+    threshold = max(threshold, floor, 0.0)  # confidences lie in [0, 1]; too few inliers sit at -1
     passed = conf >= threshold
     calibration = {**model, "calibrated": True, "target_precision": target, "threshold": threshold,
                    "threshold_fitted": float(cut) if cut is not None else None, "threshold_floor": floor,
+                   "min_inliers": int(min_inliers),
                    "samples": len({t["query"] for t in trials}), "trials": len(trials), "candidates": int(len(y)), "reached_target": cut is not None}
     summary = {
         "queries": len({t["query"] for t in trials}), "trials": len(trials),
@@ -366,7 +376,8 @@ def _calibrate(mi: MapIndex, target: float, radius_m: float, k: int, max_queries
         log.warning("calibration: %s", label_note)
         label = "place"
     try:
-        calibration, summary = fit_calibration(labelled(trials, label), target, seed=seed, floor=CONFIDENCE_FLOOR)
+        calibration, summary = fit_calibration(labelled(trials, label), target, seed=seed, floor=CONFIDENCE_FLOOR,
+                                               min_inliers=MIN_MATCHED_INLIERS)
     except IndexError_ as e:
         raise IndexError_(f"{mi.index_dir}: {e}") from None
     calibration.update(radius_m=radius_m, unmapped_radius_m=unmapped_radius_m, k=k, label=label)

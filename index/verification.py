@@ -401,7 +401,8 @@ def rescore(candidates: list[VerifiedCandidate], records_by_id: dict[int, Submap
     else:
         # by confidence (a calibrated model weighs inliers with the other evidence), then inliers
         out.sort(key=lambda v: (-v.confidence, -v.inliers, -v.fitness, v.rank_before))
-    status, best_conf = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]))
+    status, best_conf = decide(out, records_by_id=records_by_id, threshold=float(calibration["threshold"]),
+                               min_inliers=int(calibration.get("min_inliers", 0)))
     best = out[0] if out else None
     if len(searched) < len(candidates):
         conf = {v.id: v.confidence for v in _scored(candidates, records_by_id, calibration)}
@@ -454,11 +455,13 @@ def _one_blas_thread() -> None:
 
 
 def decide(verified: list[VerifiedCandidate], *, records_by_id: dict[int, SubmapRecord],
-           threshold: float) -> tuple[str, float]:
+           threshold: float, min_inliers: int = 0) -> tuple[str, float]:
     """``matched`` when the best candidate (the first) clears the threshold and no other confident
     candidate places the query elsewhere (:func:`places_elsewhere`); ``ambiguous`` when one does;
-    ``unknown`` below the threshold. The others need not be in order of confidence."""
-    if not verified or verified[0].confidence < threshold:
+    ``unknown`` below the threshold, or where the best rests on fewer than ``min_inliers`` feature
+    matches (a map's own fit: :data:`index.calibrate.MIN_MATCHED_INLIERS`). The others need not
+    be in order of confidence."""
+    if not verified or verified[0].confidence < threshold or verified[0].inliers < min_inliers:
         return "unknown", verified[0].confidence if verified else 0.0
     best = verified[0]
     for other in verified[1:]:

@@ -362,3 +362,39 @@ def test_a_calibrated_answer_is_refined_also_when_it_is_not_the_most_inliers(liv
             searched = [c for c in verdict.candidates if c.rank_before >= 0]
             answered_other += best.inliers < max(c.inliers for c in searched)
     assert answered_other >= 1
+
+
+def test_a_confident_answer_on_too_few_inliers_is_not_matched(livox_index, tmp_path):
+    """A map's own fit keeps MIN_MATCHED_INLIERS in its manifest; ``rescore`` then answers
+    ``unknown`` where the most confident candidate rests on fewer inliers, whatever its
+    confidence, and the same registrations under a bar of 0 are ``matched``."""
+    import shutil
+
+    from index.calibrate import MIN_MATCHED_INLIERS, calibrate
+    from index.store import MapIndex
+    from index.verification import rescore, verify
+    from model.io import read_scan
+
+    idx = tmp_path / "idx"
+    shutil.copytree(livox_index, idx)
+    calibrate(idx, max_queries=20, gap=30, k=5, progress=False)
+    with MapIndex.open(idx, expected_spec=None) as mi:
+        cal = mi.calibration
+        assert cal["min_inliers"] == MIN_MATCHED_INLIERS == 15
+        records = {r.id: r for r in mi.records()}
+        verdict = verify(mi, read_scan(mi.get(70).source, "pcd"), [60, 30, 100, 10, 69], calibration=cal)
+        # the bar at the answer's own confidence: only the inlier count decides
+        lenient = {**cal, "threshold": verdict.best.confidence, "min_inliers": 0}
+        assert rescore(verdict.candidates, records, lenient).status == "matched"
+        few = verdict.best.inliers + 1
+        again = rescore(verdict.candidates, records, {**lenient, "min_inliers": few})
+        assert again.status == "unknown" and again.best.id == verdict.best.id
+        assert rescore(verdict.candidates, records, {**lenient, "min_inliers": few - 1}).status == "matched"
+
+
+def test_the_fit_never_passes_an_answer_on_too_few_inliers():
+    trials = _trials(600, seed=4)
+    _, plain = fit_calibration(trials, 0.9)
+    _, barred = fit_calibration(trials, 0.9, min_inliers=10**6)
+    assert plain["precision_matched"] is not None and barred["precision_matched"] is None
+    assert barred["unmapped_unknown"] == 1.0 and barred["recall_matched"] == 0.0
