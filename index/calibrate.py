@@ -14,7 +14,8 @@ A logistic model over a few registration features (:mod:`index.confidence`: inli
 ratio, fitness, RMSE, the runner-up at another place, pose agreement, registered offset) is
 fitted to which candidates are right, and the threshold is the lowest confidence at which the
 trials' answers were at least ``target_precision`` precise, measured out of fold, and never
-below :data:`CONFIDENCE_FLOOR`. A candidate is right (``label``, :func:`labelled`) where the
+below :data:`CONFIDENCE_FLOOR`; an answer on fewer than :data:`MIN_MATCHED_INLIERS` inliers is
+never ``matched``. A candidate is right (``label``, :func:`labelled`) where the
 query's pose through it lies within 1 m and 5 deg of the query's true pose (``pose``, default),
 or where its entry lies within ``radius_m`` of the query (``place``, the fit before poses were
 judged; maps whose entries have no orientation or no metric clouds fall back to it). Both go

@@ -457,6 +457,8 @@ def _calibrate(args) -> int:
     basis = (f">= {cal['inlier_threshold']:.0f} inliers" if cal.get("inlier_threshold") is not None
              else f"a logistic of {', '.join(cal.get('features', []))}")
     print(f"  threshold: confidence {cal['threshold']:.3f} ({basis}) for precision {cal['target_precision']}")
+    if cal.get("min_inliers"):
+        print(f"  matched needs at least {cal['min_inliers']} inliers")
     if summary.get("label_note"):
         print(f"  {summary['label_note']}")
     right = {"pose": "pose within 1 m and 5 deg", "place": f"entry within {cal.get('radius_m', args.radius):g} m"}

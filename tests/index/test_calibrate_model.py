@@ -331,7 +331,9 @@ def test_rpr_index_calibrate_says_what_it_judged_by(livox_index, tmp_path, capsy
     idx = tmp_path / "idx"
     shutil.copytree(livox_index, idx)
     assert main(["calibrate", str(idx), "--queries", "20", "-k", "5", "--no-progress"]) == 0
-    assert "matched answers (pose within 1 m and 5 deg): precision" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "matched answers (pose within 1 m and 5 deg): precision" in out
+    assert "matched needs at least 15 inliers" in out
     assert main(["calibrate", str(idx), "--queries", "20", "-k", "5", "--no-progress", "--label", "place"]) == 0
     assert "matched answers (entry within 5 m): precision" in capsys.readouterr().out
     with pytest.raises(SystemExit) as exc:
