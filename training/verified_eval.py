@@ -142,6 +142,7 @@ def _pose_right(q: dict) -> bool:
 
 
 def _share(flags: list[bool]) -> float | None:
+    """Percent of ``flags`` true, to 2 decimals (None: no flags)."""
     return round(100.0 * sum(flags) / len(flags), 2) if flags else None
 
 
@@ -152,7 +153,7 @@ def summarise(per_query: list[dict], k: int) -> dict:
     judged = mapped + unmapped
 
     def rate(rows: list[dict], key: str) -> float | None:
-        return round(100.0 * sum(bool(r[key]) for r in rows) / len(rows), 2) if rows else None
+        return _share([bool(r[key]) for r in rows])
 
     right_after = [q for q in per_query if q["right_after"] and q.get("pose_error_m") is not None]
     matched = [q for q in judged if q["status"] == "matched"]
